@@ -23,10 +23,17 @@ from .fit import fit, recost_nodes
 from .layout import Bvh
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
+from .sah import sah_cost
 from .split import AUTO_THRESHOLD, presplit, split_statistic
 from .treelet import MAX_LEAVES, restructure
 from .treelet_lane import restructure_lane
 from .work_tree import CostModel, WorkTree, area, depth_levels
+
+# split='auto' keeps the pre-split tree only where its layout SAH is at least this much
+# lower than the unsplit tree's: splitting adds ~30% references (memory, build time), and
+# a gain within this band does not carry over to rays (teapot-in-stadium: SAH -0.7%, nodes +
+# triangles per primary ray +20%; every scene that splitting helped gained >= 4% SAH).
+AUTO_MIN_SAH_GAIN = 0.01
 
 
 class InvalidGeometryError(ValueError):
@@ -45,10 +52,12 @@ class BuildConfig:
     ``'lane'`` (one lane per treelet, tables in registers; see ``treelet_lane``) or
     ``'auto'`` (warp on CUDA, lane on LLVM); both give bit-identical trees.
     ``freeze``: replay the per-level kernels with ``dr.freeze`` instead of re-tracing.
-    ``split``: triangle pre-splitting (``split.py``): ``'on'``, ``'off'`` (default) or
-    ``'auto'``, which decides per scene from ``split.split_statistic``. The default is
-    off because on this corpus the pre-split trees traverse worse on 9 of 18 scenes
-    (README); ``split_beta``: the budget, extra references per triangle.
+    ``split``: triangle pre-splitting (``split.py``): ``'on'``, ``'off'`` or ``'auto'``
+    (default): off where ``split.split_statistic`` is below ``AUTO_THRESHOLD`` (scanned
+    meshes, no second build), otherwise both trees are built and the pre-split one kept
+    only where its layout SAH is lower by more than ``AUTO_MIN_SAH_GAIN`` (README:
+    never a higher SAH than ``'off'``; up to ~2x the build time on the scenes past the
+    statistic); ``split_beta``: the budget, extra references per triangle.
     """
 
     treelet: int = 7
@@ -61,7 +70,7 @@ class BuildConfig:
     backend: str = "llvm"
     dp: str = "auto"
     freeze: bool = True
-    split: str = "off"
+    split: str = "auto"
     split_beta: float = 0.3
 
     def cost_model(self) -> CostModel:
@@ -287,19 +296,101 @@ def _refs(
     return ref_tri, first, count, verts
 
 
-def _references(
-    m: Any, pos: Any, idx: Any, lo: list, hi: list, bounds: tuple, cfg: BuildConfig, report: dict
-) -> tuple[list, list, Any]:
-    """The boxes the tree is built over and their triangle ids: the triangles'
-    own boxes, or their pre-split pieces where ``split`` says so. ``bounds`` = scene box,
-    also the grid of the split planes."""
-    nf = dr.width(lo[0])
+def _split_refs(pos: Any, idx: Any, lo: list, hi: list, bounds: tuple, cfg: BuildConfig) -> tuple:
+    """The pre-split references (boxes, triangle ids) and the split stats."""
+    res = presplit(pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta)
+    return (res.lo, res.hi, res.tri), res
+
+
+def _tree_bvh(
+    m: Any, pos: Any, idx: Any, refs: tuple, ctx: tuple, report: dict, split: bool
+) -> Bvh:
+    """Radix tree, fit, treelet rounds and collapse over the references ``refs`` = (lo,
+    hi, triangle id); ``ctx`` = (cfg, timer, bounds, nf). Writes the tree's SAH, depth,
+    rounds and decisions into ``report``. ``split``: pieces of one triangle that end in
+    one leaf are merged."""
+    cfg, timer, bounds, nf = ctx
+    ref_lo, ref_hi, ref_of = refs
+    tree, perm = _initial_tree(m, ref_lo, ref_hi, cfg, timer)
+    levels = fit(tree, cfg.cost_model(), cfg.freeze)
+    timer.lap("fit")
+    report["sah_initial"] = root_sah(tree)
+    report["dp"] = cfg.dp_mode()
+    report["depth_initial"] = len(levels)
+    optimise_rounds(tree, cfg, timer, report)
+    report["sah"] = root_sah(tree)
+    out = collapse(tree, cfg.cost_model())
+    tri_of = dr.gather(m.UInt32, ref_of, perm)
+    ref_tri, first, count, verts = _refs(
+        m, pos, idx, tri_of, out["leaf_of_prim"], out["num_leaves"], split
+    )
+    timer.lap("collapse")
+    bvh = Bvh(
+        node_bounds=out["node_bounds"],
+        node_child=out["node_child"],
+        leaf_first=first,
+        leaf_count=count,
+        ref_tri=ref_tri,
+        ref_verts=verts,
+        root=out["root"],
+        num_triangles=nf,
+        bounds_lo=bounds[0],
+        bounds_hi=bounds[1],
+    )
+    report["tree_references"] = tree.n
+    report["depth"] = out["depth"] + 1
+    return bvh
+
+
+def _choose_by_sah(m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, report: dict):
+    """``split='auto'`` past the statistic: build the tree without and with splitting
+    and keep the pre-split one only where its layout SAH is lower by more than
+    ``AUTO_MIN_SAH_GAIN``.
+
+    Why two builds: on ../shared/scenes no statistic of the triangles separates the
+    scenes that splitting helps from those it hurts (README): splitting axis-aligned
+    triangles (walls, floors made of quads) raises the SAH, the pieces of both triangles
+    of a quad still span the quad, while the same splits pay off in other rooms. The SAH of
+    the two finished trees does separate them, at the price of a second build.
+    """
+    cfg, timer, bounds, nf = ctx
     tri = dr.arange(m.UInt32, nf)
-    grid_lo, grid_hi = bounds
+    rep_off = {"decisions": []}
+    bvh_off = _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, rep_off, False)
+    refs, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
+    timer.lap("split")
+    rep_on = {"decisions": []}
+    bvh_on = _tree_bvh(m, pos, idx, refs, ctx, rep_on, True)
+    sah_off, sah_on = sah_cost(bvh_off), sah_cost(bvh_on)
+    on = sah_on < (1.0 - AUTO_MIN_SAH_GAIN) * sah_off
+    stat = report["split_statistic"]
+    reason = (
+        f"auto: importance-weighted excess box area {stat:.3f} >= {AUTO_THRESHOLD}; "
+        f"layout SAH {sah_on:.4g} with splitting vs {sah_off:.4g} without "
+        f"(splitting kept where > {100 * AUTO_MIN_SAH_GAIN:g}% lower)"
+    )
+    report.update(split="on" if on else "off", split_reason=reason)
+    report["split_candidates"] = {"off": sah_off, "on": sah_on, "on_added": res.added}
+    if on:
+        report.update(split_added=res.added, split_stats=res.stats)
+    chosen = rep_on if on else rep_off
+    report["decisions"].extend(chosen.pop("decisions"))
+    report.update(chosen)
+    return bvh_on if on else bvh_off
+
+
+def _split_and_build(
+    m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, report: dict
+) -> Bvh:
+    """Pre-splitting as ``cfg.split`` says, then the tree (see ``_tree_bvh``).
+    ``bounds`` (in ``ctx``) = scene box, also the grid of the split planes."""
+    cfg, timer, bounds, nf = ctx
+    tri = dr.arange(m.UInt32, nf)
     if cfg.split == "off":
         report.update(split="off", split_reason="split='off'")
-        return lo, hi, tri
-    stat = split_statistic(pos, idx, lo, hi, grid_lo, grid_hi)
+        timer.lap("split")
+        return _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, report, False)
+    stat = split_statistic(pos, idx, lo, hi, bounds[0], bounds[1])
     report["split_statistic"] = stat
     if cfg.split == "auto" and stat < AUTO_THRESHOLD:
         report.update(
@@ -308,15 +399,15 @@ def _references(
                 f"auto: importance-weighted excess box area {stat:.3f} < {AUTO_THRESHOLD}"
             ),
         )
-        return lo, hi, tri
-    res = presplit(pos, idx, lo, hi, grid_lo, grid_hi, beta=cfg.split_beta)
-    reason = (
-        "split='on'"
-        if cfg.split == "on"
-        else (f"auto: importance-weighted excess box area {stat:.3f} >= {AUTO_THRESHOLD}")
-    )
-    report.update(split="on", split_reason=reason, split_added=res.added, split_stats=res.stats)
-    return res.lo, res.hi, res.tri
+        timer.lap("split")
+        return _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, report, False)
+    if cfg.split == "auto":
+        return _choose_by_sah(m, pos, idx, lo, hi, ctx, report)
+    refs, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
+    report.update(split="on", split_reason="split='on'", split_added=res.added)
+    report["split_stats"] = res.stats
+    timer.lap("split")
+    return _tree_bvh(m, pos, idx, refs, ctx, report, True)
 
 
 def build(positions: Any, indices: Any = None, config: BuildConfig | None = None) -> Bvh:
@@ -339,44 +430,15 @@ def build(positions: Any, indices: Any = None, config: BuildConfig | None = None
         tuple(float(dr.min(a)[0]) for a in lo),
         tuple(float(dr.max(a)[0]) for a in hi),
     )
-    ref_lo, ref_hi, ref_of = _references(m, pos, idx, lo, hi, bounds, cfg, report)
-    timer.lap("split")
-    tree, perm = _initial_tree(m, ref_lo, ref_hi, cfg, timer)
-    levels = fit(tree, cfg.cost_model(), cfg.freeze)
-    timer.lap("fit")
-    report["sah_initial"] = root_sah(tree)
-    report["dp"] = cfg.dp_mode()
-    report["depth_initial"] = len(levels)
-    optimise_rounds(tree, cfg, timer, report)
-    report["sah"] = root_sah(tree)
-    out = collapse(tree, cfg.cost_model())
-    tri_of = dr.gather(m.UInt32, ref_of, perm)
-    ref_tri, first, count, verts = _refs(
-        m, pos, idx, tri_of, out["leaf_of_prim"], out["num_leaves"], report["split"] == "on"
-    )
-    timer.lap("collapse")
-    bvh = Bvh(
-        node_bounds=out["node_bounds"],
-        node_child=out["node_child"],
-        leaf_first=first,
-        leaf_count=count,
-        ref_tri=ref_tri,
-        ref_verts=verts,
-        root=out["root"],
-        num_triangles=nf,
-        bounds_lo=bounds[0],
-        bounds_hi=bounds[1],
-    )
-    counts = np.asarray(count)
+    bvh = _split_and_build(m, pos, idx, lo, hi, (cfg, timer, bounds, nf), report)
+    counts = np.asarray(bvh.leaf_count)
     report.update(
         triangles=nf,
         references=bvh.num_refs,
-        tree_references=tree.n,
         nodes=bvh.num_nodes,
         leaves=bvh.num_leaves,
         leaf_size_avg=float(counts.mean()),
         leaf_size_max=int(counts.max()),
-        depth=out["depth"] + 1,
         stages_ms=timer.stages,
         build_ms=sum(timer.stages.values()),
         backend=cfg.backend,

@@ -316,3 +316,63 @@ def test_split_statistic_separates() -> None:
         return split_statistic(pos, idx, lo, hi, glo, ghi)
 
     assert stat(small) < AUTO_THRESHOLD < stat(stiff)
+
+
+# --- split='auto': the SAH of the two trees decides -------------------------------------
+
+
+def _indexed(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, np.float32)
+    return t.reshape(-1, 3), np.arange(3 * len(t), dtype=np.uint32).reshape(-1, 3)
+
+
+def _room(n: int = 300) -> tuple[np.ndarray, np.ndarray]:
+    """A floor and a wall, each one axis-aligned quad (2 triangles), and small clutter."""
+    rng = np.random.default_rng(5)
+    s = 4.0
+    quads = [
+        [[0, 0, 0], [s, 0, 0], [s, 0, s]],
+        [[0, 0, 0], [s, 0, s], [0, 0, s]],
+        [[0, 0, 0], [s, 0, 0], [s, s, 0]],
+        [[0, 0, 0], [s, s, 0], [0, s, 0]],
+    ]
+    small = 1.0 + 2 * rng.random((n, 1, 3)) + 0.05 * rng.random((n, 3, 3))
+    return _indexed(np.concatenate([np.array(quads, float), small]))
+
+
+def test_splitting_axis_aligned_quads_raises_sah_and_auto_keeps_it_off() -> None:
+    # The regression behind classroom (SAH 3.42 -> 5.30) and extreme-plane (5.37 -> 7.10):
+    # each triangle of a quad loses box area when split, but the pieces of the two
+    # triangles still span the quad in every half, so the tree gains nodes and no
+    # smaller boxes (measured: floor split once at x = 0, leaf cost 2A -> 1.2A + 2A).
+    from trbvh.drjit_kernels.build import BuildConfig, build
+    from trbvh.drjit_kernels.sah import sah_cost
+
+    pos, idx = _room()
+    off = sah_cost(build(pos, idx, BuildConfig(split="off")))
+    on = sah_cost(build(pos, idx, BuildConfig(split="on")))
+    assert on > 1.1 * off
+    auto = build(pos, idx, BuildConfig(split="auto"))
+    r = auto.report
+    assert r["split_statistic"] >= AUTO_THRESHOLD  # the statistic alone would split
+    assert r["split"] == "off" and "layout SAH" in r["split_reason"]
+    assert sah_cost(auto) == pytest.approx(off, rel=1e-6)
+    assert r["split_candidates"]["on"] == pytest.approx(on, rel=1e-6)
+
+
+def test_auto_keeps_splitting_where_it_lowers_sah() -> None:
+    from trbvh.drjit_kernels.build import AUTO_MIN_SAH_GAIN, BuildConfig, build
+    from trbvh.drjit_kernels.sah import sah_cost
+    from trbvh.drjit_kernels.validate import validate_bvh
+
+    rng = np.random.default_rng(4)
+    a = rng.random((200, 3))
+    # Long thin triangles across the cube: boxes far larger than the triangles.
+    pos, idx = _indexed(np.stack([a, 1 - a + 0.02 * rng.random((200, 3)), a + 0.01], 1))
+    off = sah_cost(build(pos, idx, BuildConfig(split="off")))
+    auto = build(pos, idx)  # the default is 'auto'
+    validate_bvh(auto, pos, idx, split=True)
+    r = auto.report
+    assert r["split"] == "on" and r["split_added"] > 0
+    assert sah_cost(auto) < (1 - AUTO_MIN_SAH_GAIN) * off
+    assert r["split_candidates"]["off"] == pytest.approx(off, rel=1e-6)
