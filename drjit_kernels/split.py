@@ -68,11 +68,14 @@ from .morton import BITS_PER_AXIS
 # pre-split tree traverses worse. Measured with `trbvh bench-split ../shared/scenes` (nodes +
 # triangles per primary ray, on vs off), the cap changes extreme-plane +105% -> +3%,
 # spaceship +54% -> +10%, museum +27% -> -4%, kitchen +13% -> -1%, and keeps the gains on
-# conference (-23%), staircase (-25%), sponza (-21%), sportscar (-19%). The budget is still
-# spent (D grows), so the D search is unchanged.
+# conference (-23%), staircase (-25%), sponza (-21%), sportscar (-19%). Where few triangles
+# qualify the capped sum stays below s_max even at D_max (measured: extreme-plane 3,223 of
+# 124,622 splits, teapot-in-stadium 3,616 of 23,002; s_sum in the stats); the D search is
+# unchanged and the rest of the budget is not spent.
 MAX_SPLITS_PER_TRIANGLE = 4
 
-# split='auto' turns splitting on where split_statistic exceeds this. Measured (scene
+# split='auto' leaves splitting off below this without a second build (above it,
+# build.py compares the SAH of the trees without and with splitting). Measured (scene
 # triangle-box bounds as the grid): conference 0.21, extreme-plane 0.32,
 # teapot-in-stadium 0.16 (on) against bunny 0.039, armadillo 0.018, lost-empire 0.034
 # (off). Over the rest of ../shared/scenes the lowest value is sibenik's 0.11 (all the
