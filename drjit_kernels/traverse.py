@@ -63,7 +63,9 @@ OPTS = {
     "sort_rays": "0",
     "child64": "1",
     "quantised": "0",
+    "persistent": "auto",
 }
+LLVM_BLOCK = 16384  # lanes per work unit of Dr.Jit's LLVM thread pool (measured)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
 NONE = 0xFFFFFFFF  # "no reference": empty stack / finished ray; also prim on a miss
 _EPS = 2.0**-24
@@ -126,7 +128,10 @@ def _smax(a, b):
 class _Ray:
     """Per-ray constants: box-test reciprocals and the watertight shear/permutation."""
 
-    def __init__(self, T: _Types, o, d, tmin) -> None:
+    def __init__(self, T: _Types, o, d, tmin, state: tuple | None = None) -> None:
+        if state is not None:
+            self._from_state(state)
+            return
         self.o = [T.Float(o[k]) for k in range(3)]
         dd = [T.Float(d[k]) for k in range(3)]
         self.inv = [1.0 / dd[k] for k in range(3)]  # +-inf for +-0: sign kept
@@ -146,6 +151,20 @@ class _Ray:
         self.shear_y = _pick(dd, ky) / dz
         self.shear_z = 1.0 / dz
         self.ok = (_pick(self.o, kx), _pick(self.o, ky), _pick(self.o, kz))
+
+    def state(self) -> tuple:
+        """The constants as a flat tuple (loop state of the persistent traversal); the
+        derived ones (``neg``, ``ok``) are recomputed by ``_from_state``."""
+        kx, ky, kz = self.k
+        return (*self.o, *self.inv, self.tmin, self.shear_x, self.shear_y, self.shear_z,
+                kx | (ky << 2) | (kz << 4))  # fmt: skip
+
+    def _from_state(self, s: tuple) -> None:
+        self.o, self.inv, self.tmin = list(s[0:3]), list(s[3:6]), s[6]
+        self.shear_x, self.shear_y, self.shear_z = s[7:10]
+        self.k = (s[10] & 3, (s[10] >> 2) & 3, s[10] >> 4)
+        self.neg = [self.inv[k] < 0 for k in range(3)]
+        self.ok = tuple(_pick(self.o, k) for k in self.k)
 
 
 def _pick(v: list, k):
@@ -368,6 +387,9 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
             bvh, o, d, tmin, tmax, False, counters, active
         )
         nb = nn * 2 if counters else None
+    elif use_persistent(bvh, d, False, counters):
+        T, (t, ref, u, v) = _traverse_persistent(bvh, o, d, tmin, tmax, False, active)
+        nn = nb = nt = ni = None
     else:
         T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
             bvh, o, d, tmin, tmax, False, counters, active
@@ -407,6 +429,9 @@ def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
             bvh, o, d, tmin, tmax, True, counters, active
         )
+    elif use_persistent(bvh, d, True, counters):
+        _, (_, ref, _, _) = _traverse_persistent(bvh, o, d, tmin, tmax, True, active)
+        nn = nt = None
     else:
         _, (_, _, _, _, _, _, ref, _, _, nn, _, nt, _) = _traverse_wide(
             bvh, o, d, tmin, tmax, True, counters, active
@@ -496,34 +521,154 @@ def _wide_triangle(T: _Types, tri, ray: _Ray, ref, tmax, active):
     return _woop(T, ray, q, tmax, active)
 
 
-def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
-    from .wide import COUNT_SHIFT, EMPTY
+class _WideData:
+    """The arrays of a ``WideBvh`` as one backend's types, and its static parameters."""
 
-    w = wb.width
-    # Rounded up to a power of two: the size is part of the kernel, so an exact size
-    # per tree would compile a new traversal kernel for almost every scene.
-    stack_size = max(16, 1 << wb.stack_bound.bit_length())
-    if stack_size > MAX_WIDE_STACK:
-        raise ValueError(f"wide BVH needs a stack of {stack_size} > {MAX_WIDE_STACK} entries")
+    def __init__(self, T: _Types, wb) -> None:
+        from .wide import COUNT_SHIFT
+
+        self.w = wb.width
+        # Rounded up to a power of two: the size is part of the kernel, so an exact size
+        # per tree would compile a new traversal kernel for almost every scene.
+        self.stack_size = max(16, 1 << wb.stack_bound.bit_length())
+        if self.stack_size > MAX_WIDE_STACK:
+            raise ValueError(
+                f"wide BVH needs a stack of {self.stack_size} > {MAX_WIDE_STACK} entries"
+            )
+        self.box, self.child = T.UInt64(wb.node_box), T.UInt32(wb.node_child)
+        self.tri = T.UInt64(wb.tri)
+        self.child64 = T.UInt64(wb.child64)
+        use_q = OPTS["quantised"] != "0" and wb.node_q is not None
+        self.nq = T.UInt64(wb.node_q) if use_q else None
+        self.count_shift = COUNT_SHIFT
+
+
+def _wide_types(wb, o) -> _Types:
     Float = type(o[0]) if dr.is_array_v(o[0]) else dr.float32_array_t(type(wb.node_child))
     T = _Types(Float)
     T.UInt64 = dr.uint64_array_t(Float)
+    return T
+
+
+def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
+    """Rays that can be traced: finite origin/direction/tmin, tmin <= tmax, tmax not NaN."""
+    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
+    return ok & dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
+
+
+def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node):
+    """One wide node visit of lanes ``in_node``; ``st`` = [cur, sp, stack, tc, te, t, nn,
+    nb], updated in place. A lane that reaches a leaf loads its triangle range and pops
+    its next node in the same step."""
+    from .wide import EMPTY
+
+    cur, sp, stack, tc, te, t, nn, nb = st
+    w = wd.w
+    inner = in_node & ((cur & LEAF_BIT) == 0)
+    if wd.nq is not None:
+        hits, tns = _wide_boxes_q(T, wd.nq, ray, cur, t, w, inner)
+    else:
+        hits, tns = _wide_boxes(T, wd.box, ray, cur, t, w, inner)
+    if OPTS["child64"] != "0":
+        kids = []
+        for j in range(w // 2):
+            pair = dr.gather(T.UInt64, wd.child64, (w // 2) * cur + j, inner)
+            kids += [T.UInt32(pair & 0xFFFFFFFF), T.UInt32(pair >> 32)]
+    else:
+        kids = [dr.gather(T.UInt32, wd.child, w * cur + j, inner) for j in range(w)]
+    hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
+    if counters:
+        nn = dr.select(inner, nn + 1, nn)
+        for c in kids:  # every non-empty slot of a visited node is one box test
+            nb = dr.select(inner & (c != EMPTY), nb + 1, nb)
+    # Nearest first: sort (tnear, child) with misses last, push all but the nearest
+    # far-to-near, so the stack pops them in order of distance.
+    keys = [dr.select(h, tn, dr.inf) for h, tn in zip(hits, tns, strict=True)]
+    for a, b in _NETWORKS[w]:
+        swap = keys[b] < keys[a]
+        keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
+        kids[a], kids[b] = dr.select(swap, kids[b], kids[a]), dr.select(swap, kids[a], kids[b])
+    nhit = dr.zeros(T.UInt32, dr.width(cur))
+    for h in hits:
+        nhit = dr.select(h, nhit + 1, nhit)
+    for j in range(1, w):
+        stack.write(kids[j], sp + nhit - 1 - j, inner & (nhit > j))
+    sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
+    popped, sp = _pop(T, stack, sp, inner & (nhit == 0))
+    cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
+    leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
+    first = cur & ((1 << wd.count_shift) - 1)
+    tc = dr.select(leaf, first, tc)
+    te = dr.select(leaf, first + ((cur >> wd.count_shift) & 0xF) + 1, te)
+    popped, sp = _pop(T, stack, sp, leaf)
+    st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb]
+
+
+def _tri_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool):
+    """One triangle test of every lane with a pending reference; ``st`` = [tc, te, t,
+    ref, u, v, nt], updated in place."""
+    tc, te, t, ref, u, v, nt = st
+    tri_on = tc < te
+    hit, th, uh, vh = _wide_triangle(T, wd.tri, ray, tc, t, tri_on)
+    if counters:
+        nt = dr.select(tri_on, nt + 1, nt)
+    st[:] = [dr.select(tri_on, tc + 1, tc), te, dr.select(hit, th, t), dr.select(hit, tc, ref),
+             dr.select(hit, uh, u), dr.select(hit, vh, v), nt]  # fmt: skip
+
+
+def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
+    """One while-while round (Aila & Laine 2009) on ``st`` = [cur, sp, stack, tc, te, t,
+    ref, u, v, nn, nb, nt, ni]: nodes until every lane of the packet holds a leaf (or is
+    done), then triangles until every lane has finished its leaf; each inner trip
+    executes only its own phase's code."""
+    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+
+    def ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
+        go = (tc >= te) & (cur != NONE)
+        return go & (ref == NONE) if any_hit else go
+
+    def nbody(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
+        s = [cur, sp, stack, tc, te, t, nn, nb]
+        _node_step(T, wd, ray, s, counters, ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni))
+        cur, sp, stack, tc, te, t, nn, nb = s
+        return cur, sp, stack, tc, te, t, ref, nn, nb, ni + 1 if counters else ni
+
+    cur, sp, stack, tc, te, t, ref, nn, nb, ni = dr.while_loop(
+        (cur, sp, stack, tc, te, t, ref, nn, nb, ni), ncond, nbody, label="trbvh_nodes"
+    )
+
+    def tcond(tc, te, t, ref, u, v, nt, ni):
+        on = tc < te
+        return on & (ref == NONE) if any_hit else on
+
+    def tbody(tc, te, t, ref, u, v, nt, ni):
+        s = [tc, te, t, ref, u, v, nt]
+        _tri_step(T, wd, ray, s, counters)
+        return (*s, ni + 1 if counters else ni)
+
+    tc, te, t, ref, u, v, nt, ni = dr.while_loop(
+        (tc, te, t, ref, u, v, nt, ni), tcond, tbody, label="trbvh_tris"
+    )
+    st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
+
+
+def _alive(cur, tc, te, ref, any_hit: bool):
+    go = (cur != NONE) | (tc < te)
+    return go & (ref == NONE) if any_hit else go
+
+
+def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
+    T = _wide_types(wb, o)
+    wd = _WideData(T, wb)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin)
-    box, child = T.UInt64(wb.node_box), T.UInt32(wb.node_child)
-    tri = T.UInt64(wb.tri)
-    child64 = T.UInt64(wb.child64)
-    use_q = OPTS["quantised"] != "0" and wb.node_q is not None
-    nq = T.UInt64(wb.node_q) if use_q else None
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
-    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
-    ok &= dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
+    ok = _ray_ok(T, ray, d, t0, active)
     zero = dr.zeros(T.UInt32, n)  # per-lane zero (the dr.Local literal trap)
-    count_mask = (1 << COUNT_SHIFT) - 1
     state = (
         dr.select(ok, zero, NONE),  # cur: the root is wide node 0
         zero,  # sp
-        dr.alloc_local(T.UInt32, stack_size),
+        dr.alloc_local(T.UInt32, wd.stack_size),
         zero,  # tri_cur
         zero,  # tri_end
         t0,  # t
@@ -536,102 +681,144 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
         zero,  # iters
     )
 
-    def node_step(cur, sp, stack, tc, te, t, nn, nb, in_node):
-        """One wide node visit (lanes ``in_node``); a lane that reaches a leaf loads its
-        triangle range and pops its next node in the same step."""
-        inner = in_node & ((cur & LEAF_BIT) == 0)
-        if nq is not None:
-            hits, tns = _wide_boxes_q(T, nq, ray, cur, t, w, inner)
-        else:
-            hits, tns = _wide_boxes(T, box, ray, cur, t, w, inner)
-        if OPTS["child64"] != "0":
-            kids = []
-            for j in range(w // 2):
-                pair = dr.gather(T.UInt64, child64, (w // 2) * cur + j, inner)
-                kids += [T.UInt32(pair & 0xFFFFFFFF), T.UInt32(pair >> 32)]
-        else:
-            kids = [dr.gather(T.UInt32, child, w * cur + j, inner) for j in range(w)]
-        hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
-        if counters:
-            nn = dr.select(inner, nn + 1, nn)
-            for c in kids:  # every non-empty slot of a visited node is one box test
-                nb = dr.select(inner & (c != EMPTY), nb + 1, nb)
-        # Nearest first: sort (tnear, child) with misses last, push all but the nearest
-        # far-to-near, so the stack pops them in order of distance.
-        keys = [dr.select(h, tn, dr.inf) for h, tn in zip(hits, tns, strict=True)]
-        for a, b in _NETWORKS[w]:
-            swap = keys[b] < keys[a]
-            keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
-            kids[a], kids[b] = dr.select(swap, kids[b], kids[a]), dr.select(swap, kids[a], kids[b])
-        nhit = zero
-        for h in hits:
-            nhit = dr.select(h, nhit + 1, nhit)
-        for j in range(1, w):
-            stack.write(kids[j], sp + nhit - 1 - j, inner & (nhit > j))
-        sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
-        popped, sp = _pop(T, stack, sp, inner & (nhit == 0))
-        cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
-        leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
-        first = cur & count_mask
-        tc = dr.select(leaf, first, tc)
-        te = dr.select(leaf, first + ((cur >> COUNT_SHIFT) & 0xF) + 1, te)
-        popped, sp = _pop(T, stack, sp, leaf)
-        cur = dr.select(leaf, popped, cur)
-        return cur, sp, tc, te, nn, nb
-
-    def tri_step(tc, te, t, ref, u, v, nt):
-        tri_on = tc < te
-        hit, th, uh, vh = _wide_triangle(T, tri, ray, tc, t, tri_on)
-        t, ref = dr.select(hit, th, t), dr.select(hit, tc, ref)
-        u, v = dr.select(hit, uh, u), dr.select(hit, vh, v)
-        tc = dr.select(tri_on, tc + 1, tc)
-        if counters:
-            nt = dr.select(tri_on, nt + 1, nt)
-        return tc, t, ref, u, v, nt
-
     def cond(cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni):
-        alive = (cur != NONE) | (tc < te)
-        return alive & (ref == NONE) if any_hit else alive
+        return _alive(cur, tc, te, ref, any_hit)
 
     def body(cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni):
-        in_node = (tc >= te) & (cur != NONE)
-        cur, sp, tc, te, nn, nb = node_step(cur, sp, stack, tc, te, t, nn, nb, in_node)
-        tc, t, ref, u, v, nt = tri_step(tc, te, t, ref, u, v, nt)
+        s = [cur, sp, stack, tc, te, t, nn, nb]
+        _node_step(T, wd, ray, s, counters, (tc >= te) & (cur != NONE))
+        cur, sp, stack, tc, te, t, nn, nb = s
+        s = [tc, te, t, ref, u, v, nt]
+        _tri_step(T, wd, ray, s, counters)
+        tc, te, t, ref, u, v, nt = s
         return cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni + 1 if counters else ni
 
-    def body_ww(cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni):
-        # while-while (Aila & Laine 2009): nodes until every lane has a leaf (or is done),
-        # then triangles until every lane has finished its leaf; each inner trip executes
-        # only its own phase's code.
-        def ncond(cur, sp, stack, tc, te, t, nn, nb, ni):
-            return (tc >= te) & (cur != NONE)
-
-        def nbody(cur, sp, stack, tc, te, t, nn, nb, ni):
-            cur, sp, tc, te, nn, nb = node_step(cur, sp, stack, tc, te, t, nn, nb, ncond(
-                cur, sp, stack, tc, te, t, nn, nb, ni))  # fmt: skip
-            return cur, sp, stack, tc, te, t, nn, nb, ni + 1 if counters else ni
-
-        cur, sp, stack, tc, te, t, nn, nb, ni = dr.while_loop(
-            (cur, sp, stack, tc, te, t, nn, nb, ni), ncond, nbody, label="trbvh_nodes"
-        )
-
-        def tcond(tc, te, t, ref, u, v, nt, ni):
-            on = tc < te
-            return on & (ref == NONE) if any_hit else on
-
-        def tbody(tc, te, t, ref, u, v, nt, ni):
-            tc, t, ref, u, v, nt = tri_step(tc, te, t, ref, u, v, nt)
-            return tc, te, t, ref, u, v, nt, ni + 1 if counters else ni
-
-        tc, te, t, ref, u, v, nt, ni = dr.while_loop(
-            (tc, te, t, ref, u, v, nt, ni), tcond, tbody, label="trbvh_tris"
-        )
-        if any_hit:  # a hit ends the ray: leave the pending range alone, cond stops it
-            pass
-        return cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni
+    def body_ww(*st):
+        st = list(st)
+        _leaf_rounds(T, wd, ray, st, any_hit, counters)
+        return tuple(st)
 
     labels = ("cur", "sp", "stack", "tri_cur", "tri_end", "t", "ref", "u", "v", "nodes",
               "boxes", "tris", "iters")  # fmt: skip
     step = body_ww if OPTS["structure"] == "while_while" else body
-    out = dr.while_loop(state, cond, step, labels=labels, label=f"trbvh_traverse_w{w}")
+    out = dr.while_loop(state, cond, step, labels=labels, label=f"trbvh_traverse_w{wd.w}")
     return T, out
+
+
+def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
+    """Whether a query on ``bvh`` takes the persistent-lane path (``_traverse_persistent``).
+
+    Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
+    traces each lane's own ray; there is nothing to redistribute). ``OPTS["persistent"]``:
+    "0" never, "1" always, "auto" for closest-hit queries on incoherent rays
+    (``packet_coherence`` < ``COHERENT``). Measured (bench-trace, CPU time, ratio to the
+    plain loop): closest hit on random rays 1.06-1.27x, diffuse 0.94-1.31x, but primary
+    rays 0.74x (their packets are already coherent) and any hit 0.8-1.2x (short rays:
+    the swap costs as much as the traversal), hence the "auto" rule."""
+    mode = OPTS["persistent"]
+    if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
+        return False
+    if dr.backend_v(d[0]) != dr.JitBackend.LLVM:  # the lane count is sized for LLVM_BLOCK
+        return False
+    if dr.flag(dr.JitFlag.FreezingScope):  # the "auto" rule reads a statistic back
+        return mode == "1"
+    if mode == "1":
+        return True
+    return not any_hit and dr.width(d[0]) >= 4 * PACKET and packet_coherence(d) < COHERENT
+
+
+PACKET = 16  # lanes per LLVM vector with AVX-512 (what the coherence statistic groups)
+COHERENT = 0.9
+
+
+def packet_coherence(d) -> float:
+    """Mean length of the mean unit direction of consecutive ``PACKET``-ray groups: 1 when
+    the rays of a packet are parallel (camera rays), ~0 for random directions."""
+    n = dr.width(d[0]) // PACKET * PACKET
+    Float = type(d[0])
+    idx = dr.arange(dr.uint32_array_t(Float), n)
+    u = [dr.gather(Float, d[k], idx) for k in range(3)]
+    inv = dr.rsqrt(dr.maximum(u[0] * u[0] + u[1] * u[1] + u[2] * u[2], 1e-30))
+    m = [dr.block_sum(u[k] * inv, PACKET) for k in range(3)]
+    r = dr.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) / PACKET
+    return float(dr.mean(r)[0])
+
+
+def _pack(T: _Types, a, b):
+    """Two 32-bit values (Float or UInt32) as one UInt64: ``a`` low, ``b`` high."""
+    bits = [x if dr.is_integral_v(x) else dr.reinterpret_array(T.UInt32, x) for x in (a, b)]
+    return T.UInt64(bits[0]) | (T.UInt64(bits[1]) << 32)
+
+
+def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
+    """Persistent lanes (after Aila & Laine 2009): a lane whose ray is finished takes the
+    next one from a shared queue (``dr.scatter_inc`` on one counter), so a 16-lane packet
+    keeps all its lanes busy until the queue runs dry instead of waiting for its slowest
+    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). Which lane traces which
+    ray varies from run to run; each ray's result does not. Rays go in as 4 x UInt64 (o,
+    d, tmin, tmax; an inactive ray gets tmax = NaN, which ``_ray_ok`` refuses), results
+    come out as 2 x UInt64, so a swap costs 6 memory operations; it is a symbolic ``if``,
+    skipped by packets in which no lane has finished. Returns (t, ref, u, v)."""
+    T = _wide_types(wb, o)
+    wd = _WideData(T, wb)
+    n = dr.width((o, d, tmin, tmax))
+    f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
+    f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
+    rays = dr.zeros(T.UInt64, 4 * n)
+    for j in range(4):
+        dr.scatter(rays, _pack(T, f[2 * j], f[2 * j + 1]), 4 * dr.arange(T.UInt32, n) + j)
+    res = dr.zeros(T.UInt64, 2 * n)
+    dr.eval(rays, res)
+    # Dr.Jit's LLVM backend hands each thread blocks of LLVM_BLOCK lanes and runs a
+    # block's packets one after another: with one block per thread, the first packet of
+    # each block drains the shared queue and the others find it empty.
+    lanes = max(1, min(n, LLVM_BLOCK * max(1, dr.thread_count())))
+    counter = dr.zeros(T.UInt32, 1)
+    zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
+    idle = _Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
+    state = (zero + NONE, zero, zero + NONE, zero,
+             dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + NONE, fz, fz,
+             *idle)  # fmt: skip
+
+    def swap(done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs):
+        """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
+        wr = done & (rid != NONE)
+        dr.scatter(res, _pack(T, t, ref), 2 * rid, wr)
+        dr.scatter(res, _pack(T, u, v), 2 * rid + 1, wr)
+        nxt = dr.select(done, dr.scatter_inc(counter, zero, done), nxt)
+        load = done & (nxt < n)
+        g = []
+        for j in range(4):
+            g += _split64(T, dr.gather(T.UInt64, rays, 4 * nxt + j, load))
+        ray = _Ray(T, g[0:3], g[3:6], g[6])
+        ok = _ray_ok(T, ray, g[3:6], g[7], load)
+        rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
+        cur = dr.select(load, dr.select(ok, zero, NONE), cur)
+        sp, tc, te = (dr.select(load, zero, x) for x in (sp, tc, te))
+        t, ref = dr.select(load, g[7], t), dr.select(load, NONE, ref)
+        u, v = dr.select(load, fz, u), dr.select(load, fz, v)
+        rid = dr.select(done, dr.select(load, nxt, NONE), rid)
+        return (done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs)
+
+    def cond(rid, nxt, *rest):
+        return (rid != NONE) | (nxt < n)
+
+    def body(rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs):
+        done = ~_alive(cur, tc, te, ref, any_hit)
+        _, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
+            (done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs),
+            done,
+            swap,
+            lambda *a: a,
+            label="trbvh_swap",
+        )
+        st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
+        _leaf_rounds(T, wd, _Ray(T, None, None, None, state=tuple(rs)), st, any_hit, False)
+        cur, sp, stack, tc, te, t, ref, u, v = st[:9]
+        return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)
+
+    dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
+    i = dr.arange(T.UInt32, n)
+    t, ref = _split64(T, dr.gather(T.UInt64, res, 2 * i))
+    u, v = _split64(T, dr.gather(T.UInt64, res, 2 * i + 1))
+    return T, (t, dr.reinterpret_array(T.UInt32, ref), u, v)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from drjit.llvm import Array3f, Bool, Float
 from oracle_bvh import brute_force, median_split_bvh
 from test_traverse import _near_tie, _prims, occluded, random_rays, soup, trace, uv_sphere
 from trbvh.drjit_kernels import traverse, wide
@@ -117,3 +118,64 @@ def test_ray_sorting_keeps_results():
     for f in ("t", "prim", "u", "v"):
         assert np.array_equal(getattr(a, f).numpy(), getattr(b, f).numpy())
     assert np.array_equal(occ, a.valid.numpy())
+
+
+def _persistent_case(rng, n: int) -> tuple:
+    """Random rays with finite and infinite tmax, some invalid (NaN origin, tmin > tmax)
+    and some inactive: every kind of lane the queue hands out."""
+    rays = random_rays(rng, n)
+    rays[::3, 7] = rng.uniform(0.1, 3.0, len(rays[::3]))
+    rays[5::97, 0] = np.nan
+    rays[7::89, 6] = 5.0
+    rays[7::89, 7] = 1.0
+    active = rng.uniform(size=n) > 0.1
+    return rays, active
+
+
+def _query(wb, rays, active, any_hit: bool):
+    o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+    d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+    args = (wb, o, d, Float(rays[:, 6]), Float(rays[:, 7]))
+    if any_hit:
+        return traverse.occluded(*args, active=Bool(active)).numpy()
+    h = traverse.intersect(*args, active=Bool(active))
+    return [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "valid")]
+
+
+@pytest.mark.parametrize("n_rays", [1, 37, 5000])
+def test_persistent_lanes_match_plain_loop(n_rays):
+    rng = np.random.default_rng(n_rays)
+    pos, idx = soup(rng, 600)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4)
+    rays, active = _persistent_case(rng, n_rays)
+    old = dict(traverse.OPTS)
+    try:
+        traverse.OPTS["persistent"] = "0"
+        plain = [_query(wb, rays, active, a) for a in (False, True)]
+        traverse.OPTS["persistent"] = "1"
+        assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
+        pers = [_query(wb, rays, active, a) for a in (False, True)]
+    finally:
+        traverse.OPTS.update(old)
+    for a, b in zip(plain[0], pers[0], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    assert np.array_equal(plain[1], pers[1])
+    assert not pers[1][~active].any() and not pers[0][4][~active].any()
+
+
+def test_persistent_rule():
+    rng = np.random.default_rng(3)
+    pos, idx = soup(rng, 50)
+    binary = median_split_bvh(pos, idx)
+    wb = wide.collapse(binary, 4)
+    rand = random_rays(rng, 4096)
+    d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
+    d_par = [Float(np.full(4096, x, np.float32)) for x in (0.0, 0.6, 0.8)]
+    assert traverse.packet_coherence(d_rand) < 0.5
+    assert traverse.packet_coherence(d_par) == pytest.approx(1.0, abs=1e-6)
+    assert traverse.OPTS["persistent"] == "auto"
+    assert traverse.use_persistent(wb, d_rand, False, False)
+    assert not traverse.use_persistent(wb, d_par, False, False)  # coherent: plain loop
+    assert not traverse.use_persistent(wb, d_rand, True, False)  # any hit: plain loop
+    assert not traverse.use_persistent(wb, d_rand, False, True)  # counters: plain loop
+    assert not traverse.use_persistent(binary, d_rand, False, False)
