@@ -370,7 +370,7 @@ def test_auto_keeps_splitting_where_it_lowers_sah() -> None:
     # Long thin triangles across the cube: boxes far larger than the triangles.
     pos, idx = _indexed(np.stack([a, 1 - a + 0.02 * rng.random((200, 3)), a + 0.01], 1))
     off = sah_cost(build(pos, idx, BuildConfig(split="off")))
-    auto = build(pos, idx)  # the default is 'auto'
+    auto = build(pos, idx, BuildConfig(split="auto"))
     validate_bvh(auto, pos, idx, split=True)
     r = auto.report
     assert r["split"] == "on" and r["split_added"] > 0
