@@ -764,10 +764,9 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     n = dr.width((o, d, tmin, tmax))
     f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
     f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
-    rays = dr.zeros(T.UInt64, 4 * n)
-    for j in range(4):
-        dr.scatter(rays, _pack(T, f[2 * j], f[2 * j + 1]), 4 * dr.arange(T.UInt32, n) + j)
-    res = dr.zeros(T.UInt64, 2 * n)
+    # Structure of arrays: packing is one element-wise kernel, no scatter.
+    rays = [_pack(T, f[2 * j], f[2 * j + 1]) for j in range(4)]
+    res = [dr.zeros(T.UInt64, n), dr.zeros(T.UInt64, n)]
     dr.eval(rays, res)
     # Dr.Jit's LLVM backend hands each thread blocks of LLVM_BLOCK lanes and runs a
     # block's packets one after another: with one block per thread, the first packet of
@@ -783,13 +782,13 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     def swap(done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs):
         """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
         wr = done & (rid != NONE)
-        dr.scatter(res, _pack(T, t, ref), 2 * rid, wr)
-        dr.scatter(res, _pack(T, u, v), 2 * rid + 1, wr)
+        dr.scatter(res[0], _pack(T, t, ref), rid, wr)
+        dr.scatter(res[1], _pack(T, u, v), rid, wr)
         nxt = dr.select(done, dr.scatter_inc(counter, zero, done), nxt)
         load = done & (nxt < n)
         g = []
         for j in range(4):
-            g += _split64(T, dr.gather(T.UInt64, rays, 4 * nxt + j, load))
+            g += _split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
         ray = _Ray(T, g[0:3], g[3:6], g[6])
         ok = _ray_ok(T, ray, g[3:6], g[7], load)
         rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
@@ -818,7 +817,5 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)
 
     dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
-    i = dr.arange(T.UInt32, n)
-    t, ref = _split64(T, dr.gather(T.UInt64, res, 2 * i))
-    u, v = _split64(T, dr.gather(T.UInt64, res, 2 * i + 1))
+    (t, ref), (u, v) = _split64(T, res[0]), _split64(T, res[1])
     return T, (t, dr.reinterpret_array(T.UInt32, ref), u, v)
