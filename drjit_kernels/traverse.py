@@ -233,12 +233,23 @@ def _edges64(T: _Types, p):
     )
 
 
-def _pop(T: _Types, stack, sp, mask):
-    """Pop into a new ``cur`` where ``mask``: NONE if the stack is empty."""
+def _pop(T: _Types, stack, sp, mask, size: int | None = None):
+    """Pop into a new ``cur`` where ``mask``: NONE if the stack is empty. ``size``: the
+    stack's (power-of-two) size, for the wrapped index of ``_slot``."""
     has = mask & (sp > 0)
     sp = dr.select(has, sp - 1, sp)
-    val = stack.read(sp, has)
+    val = stack.read(sp if size is None else _slot(sp, size), has)
     return dr.select(has, val, T.UInt32(NONE)), sp
+
+
+def _slot(i, size: int):
+    """Stack index ``i`` wrapped to the power-of-two ``size``. Never changes a valid
+    index (the tree's stack bound fits); it keeps every access in bounds and, above all,
+    puts ``size`` into the kernel as a literal: Dr.Jit 1.5's kernel hash ignores the size
+    of a ``dr.alloc_local`` array, so without it a traversal kernel compiled for a 16-entry
+    stack was replayed (from the in-memory or on-disk cache) for a tree that needs 64,
+    and overflowed (segfaults in multi-scene runs; test_wide.py reproduces it)."""
+    return i & (size - 1)
 
 
 def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
@@ -592,15 +603,15 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     for h in hits:
         nhit = dr.select(h, nhit + 1, nhit)
     for j in range(1, w):
-        stack.write(kids[j], sp + nhit - 1 - j, inner & (nhit > j))
+        stack.write(kids[j], _slot(sp + nhit - 1 - j, wd.stack_size), inner & (nhit > j))
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
-    popped, sp = _pop(T, stack, sp, inner & (nhit == 0))
+    popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
     cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
     leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
     first = cur & ((1 << wd.count_shift) - 1)
     tc = dr.select(leaf, first, tc)
     te = dr.select(leaf, first + ((cur >> wd.count_shift) & 0xF) + 1, te)
-    popped, sp = _pop(T, stack, sp, leaf)
+    popped, sp = _pop(T, stack, sp, leaf, wd.stack_size)
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb]
 
 

@@ -179,3 +179,29 @@ def test_persistent_rule():
     assert not traverse.use_persistent(wb, d_rand, True, False)  # any hit: plain loop
     assert not traverse.use_persistent(wb, d_rand, False, True)  # counters: plain loop
     assert not traverse.use_persistent(binary, d_rand, False, False)
+
+
+@pytest.mark.parametrize("persistent", ["0", "1"])
+def test_stack_size_is_part_of_the_kernel(persistent):
+    # Regression: Dr.Jit 1.5 hashes kernels without the size of dr.alloc_local arrays, so
+    # tracing a shallow tree (16-entry stack) first made the kernel for a deep tree (32
+    # entries) reuse the 16-entry one; its stack overflowed and the process segfaulted.
+    from trbvh.drjit_kernels.build import build
+
+    rng = np.random.default_rng(11)
+    shallow = wide.collapse(median_split_bvh(*soup(rng, 20)), 4)
+    pos, idx = soup(rng, 60000)
+    binary = build(pos, idx)
+    deep = wide.collapse(binary, 4)
+    assert shallow.stack_bound <= 16 < deep.stack_bound
+    rays = random_rays(rng, 20000)
+    old = dict(traverse.OPTS)
+    try:
+        traverse.OPTS["persistent"] = persistent
+        trace(shallow, rays)
+        got = trace(deep, rays)
+    finally:
+        traverse.OPTS.update(old)
+    want = trace(binary, rays)  # the binary traversal's stack has one fixed size
+    assert np.array_equal(got.t.numpy(), want.t.numpy())
+    assert np.array_equal(_prims(got), _prims(want))
