@@ -722,10 +722,11 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
     Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
     traces each lane's own ray; there is nothing to redistribute). ``OPTS["persistent"]``:
     "0" never, "1" always, "auto" for closest-hit queries on incoherent rays
-    (``packet_coherence`` < ``COHERENT``). Measured (bench-trace, CPU time, ratio to the
-    plain loop): closest hit on random rays 1.06-1.27x, diffuse 0.94-1.31x, but primary
-    rays 0.74x (their packets are already coherent) and any hit 0.8-1.2x (short rays:
-    the swap costs as much as the traversal), hence the "auto" rule."""
+    (``packet_coherence`` < ``COHERENT``) in trees of at least ``PERSISTENT_MIN_NODES``
+    wide nodes. Measured (ratio to the plain loop, same rays): closest hit on random and
+    diffuse rays 1.0-1.35x on conference, kitchen, museum-composite, but primary rays 0.74x
+    (their packets are already coherent), any hit 0.8-1.2x and the Cornell box 0.73x
+    (short rays: the swap costs as much as the traversal), hence the "auto" rule."""
     mode = OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -735,11 +736,17 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
         return mode == "1"
     if mode == "1":
         return True
-    return not any_hit and dr.width(d[0]) >= 4 * PACKET and packet_coherence(d) < COHERENT
+    if any_hit or dr.width(d[0]) < 4 * PACKET:
+        return False
+    big = dr.width(bvh.node_child) // bvh.width >= PERSISTENT_MIN_NODES
+    return big and packet_coherence(d) < COHERENT
 
 
 PACKET = 16  # lanes per LLVM vector with AVX-512 (what the coherence statistic groups)
 COHERENT = 0.9
+# Small trees have short rays, whose swap costs more than the idle lanes it saves
+# (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
+PERSISTENT_MIN_NODES = 4096
 
 
 def packet_coherence(d) -> float:

@@ -163,7 +163,7 @@ def test_persistent_lanes_match_plain_loop(n_rays):
     assert not pers[1][~active].any() and not pers[0][4][~active].any()
 
 
-def test_persistent_rule():
+def test_persistent_rule(monkeypatch):
     rng = np.random.default_rng(3)
     pos, idx = soup(rng, 50)
     binary = median_split_bvh(pos, idx)
@@ -174,6 +174,8 @@ def test_persistent_rule():
     assert traverse.packet_coherence(d_rand) < 0.5
     assert traverse.packet_coherence(d_par) == pytest.approx(1.0, abs=1e-6)
     assert traverse.OPTS["persistent"] == "auto"
+    assert not traverse.use_persistent(wb, d_rand, False, False)  # small tree: plain loop
+    monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
     assert traverse.use_persistent(wb, d_rand, False, False)
     assert not traverse.use_persistent(wb, d_par, False, False)  # coherent: plain loop
     assert not traverse.use_persistent(wb, d_rand, True, False)  # any hit: plain loop
