@@ -57,13 +57,16 @@ STACK_SIZE = 128
 # Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest found.
 # structure: "while_while" (Aila & Laine) or "combined" (one loop, node + triangle phase
 # per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes (needs
-# a WideBvh built with quantised=True); sort_rays: Morton-sort rays before tracing.
+# a WideBvh built with quantised=True); sort_rays: Morton-sort rays before tracing;
+# persistent: "0" / "1" / "auto" (see ``use_persistent``); any_order: child order of
+# any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
     "child64": "1",
     "quantised": "0",
     "persistent": "auto",
+    "any_order": "leaves",
 }
 LLVM_BLOCK = 16384  # lanes per work unit of Dr.Jit's LLVM thread pool (measured)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -533,9 +536,10 @@ def _wide_triangle(T: _Types, tri, ray: _Ray, ref, tmax, active):
 
 
 class _WideData:
-    """The arrays of a ``WideBvh`` as one backend's types, and its static parameters."""
+    """The arrays of a ``WideBvh`` as one backend's types, and the traversal's static
+    parameters (``leaves_first``: see ``_node_step``)."""
 
-    def __init__(self, T: _Types, wb) -> None:
+    def __init__(self, T: _Types, wb, any_hit: bool = False) -> None:
         from .wide import COUNT_SHIFT
 
         self.w = wb.width
@@ -552,6 +556,7 @@ class _WideData:
         use_q = OPTS["quantised"] != "0" and wb.node_q is not None
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
+        self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
 
 
 def _wide_types(wb, o) -> _Types:
@@ -595,6 +600,12 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     # Nearest first: sort (tnear, child) with misses last, push all but the nearest
     # far-to-near, so the stack pops them in order of distance.
     keys = [dr.select(h, tn, dr.inf) for h, tn in zip(hits, tns, strict=True)]
+    if wd.leaves_first:
+        # Any hit: leaf children before inner ones. A leaf is one cheap visit that may end
+        # the ray, and a leaf high in the tree holds triangles too large to go deeper,
+        # the likeliest occluders (museum-composite random rays: any hit 4x faster).
+        is_leaf = [h & ((c & LEAF_BIT) != 0) for h, c in zip(hits, kids, strict=True)]
+        keys = [dr.select(f, -dr.inf, k) for f, k in zip(is_leaf, keys, strict=True)]
     for a, b in _NETWORKS[w]:
         swap = keys[b] < keys[a]
         keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
@@ -670,7 +681,7 @@ def _alive(cur, tc, te, ref, any_hit: bool):
 
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
     T = _wide_types(wb, o)
-    wd = _WideData(T, wb)
+    wd = _WideData(T, wb, any_hit)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin)
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
@@ -778,7 +789,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     come out as 2 x UInt64, so a swap costs 6 memory operations; it is a symbolic ``if``,
     skipped by packets in which no lane has finished. Returns (t, ref, u, v)."""
     T = _wide_types(wb, o)
-    wd = _WideData(T, wb)
+    wd = _WideData(T, wb, any_hit)
     n = dr.width((o, d, tmin, tmax))
     f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
     f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))

@@ -207,3 +207,22 @@ def test_stack_size_is_part_of_the_kernel(persistent):
     want = trace(binary, rays)  # the binary traversal's stack has one fixed size
     assert np.array_equal(got.t.numpy(), want.t.numpy())
     assert np.array_equal(_prims(got), _prims(want))
+
+
+def test_any_hit_child_orders_agree():
+    rng = np.random.default_rng(21)
+    pos, idx = soup(rng, 800)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4)
+    rays, active = _persistent_case(rng, 3000)
+    old = dict(traverse.OPTS)
+    try:
+        out = {}
+        for order in ("near", "leaves"):
+            traverse.OPTS["any_order"] = order
+            out[order] = _query(wb, rays, active, True)
+        traverse.OPTS["persistent"] = "0"
+        closest = _query(wb, rays, active, False)
+    finally:
+        traverse.OPTS.update(old)
+    assert np.array_equal(out["near"], out["leaves"])
+    assert np.array_equal(out["leaves"], closest[4])  # any hit <=> a closest hit exists
