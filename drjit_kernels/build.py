@@ -216,10 +216,20 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
     return tree, perm
 
 
-def _round_roots(tree: WorkTree, level: Any, gamma: int) -> Any:
+def _round_plan(tree: WorkTree, gamma: int) -> list:
+    """(level, treelet roots of that level) for one round, root level first.
+
+    The roots (nodes with at least ``gamma`` leaves) are picked during the top-down level
+    pass, not level by level in the bottom-up loop: a node's leaf count cannot change in
+    a round before its own level is processed (restructuring only rewires its
+    descendants), and ``dr.compress`` waits for all queued kernels, so picking the roots
+    in the bottom-up loop stalled it once per level."""
     m = tree.m
-    big = dr.gather(m.UInt32, tree.count, level) >= gamma
-    return dr.gather(m.UInt32, level, dr.compress(big))
+    plan = []
+    for level in depth_levels(tree):
+        big = dr.gather(m.UInt32, tree.count, level) >= gamma
+        plan.append((level, dr.gather(m.UInt32, level, dr.compress(big))))
+    return plan
 
 
 def optimise_rounds(tree: WorkTree, cfg: BuildConfig, timer: _Timer, report: dict) -> None:
@@ -234,11 +244,9 @@ def optimise_rounds(tree: WorkTree, cfg: BuildConfig, timer: _Timer, report: dic
         if gamma > n_total:
             decisions.append(f"round {r + 1} skipped: gamma={gamma} exceeds {n_total} triangles")
             break
-        levels = depth_levels(tree)
         rewritten = tree.m.UInt32(0)
-        for level in reversed(levels):
+        for level, roots in reversed(_round_plan(tree, gamma)):
             recost_nodes(tree, level, cm, cfg.freeze)
-            roots = _round_roots(tree, level, gamma)
             if len(roots):
                 if cfg.dp_mode() == "lane":
                     model = (cm.ci, cm.ct, cm.max_leaf)
