@@ -74,7 +74,8 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
                 node_bounds, dr.gather(m.Float, tree.hi[c], kids), 12 * base_ + 6 * k + 3 + c
             )
         dr.eval(node_child, node_bounds)
-        n_int = int(dr.sum(m.UInt32(final_int))[0])
+        keep = dr.compress(final_int)
+        n_int = len(keep)  # one read-back per level: the compress sizes say it all
         leaf_idx = dr.compress(~final_int)
         if len(leaf_idx):
             ids = leaves_ + dr.gather(m.UInt32, leaf_rank, leaf_idx)
@@ -82,8 +83,7 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         leaves += 2 * f - n_int
         base += f
         depth += 1
-        keep = dr.compress(final_int)
-        if len(keep) == 0:
+        if n_int == 0:
             break
         frontier = dr.gather(m.UInt32, kids, keep)
     _descend(tree, owners, leaf_of_prim)
