@@ -2,7 +2,10 @@
 
 For every scene: the split statistic and what ``split='auto'`` decides, then for
 splitting off and on the SAH, the references and the mean nodes + triangles tested per
-primary ray of the scene's camera (our traversal's counters; machine-independent).
+primary ray of the scene's camera (our traversal's counters; machine-independent), and
+the same for random rays aimed at random triangles from outside the scene (``rays.
+random_rays``): the two disagree on many scenes (splitting helps incoherent rays where it
+hurts camera rays), which is worth seeing beside the issue's primary-ray metric.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-split", help="pre-splitting off vs on vs auto (Markdown table)")
     p.add_argument("paths", nargs="*", help="scenes or folders (default: built-in scenes)")
     p.add_argument("--rays", type=int, default=64 * 64, help="primary rays per scene")
+    p.add_argument("--random-rays", type=int, default=16384, help="random rays per scene")
     p.set_defaults(func=run)
 
 
@@ -47,27 +51,34 @@ def run(args: argparse.Namespace) -> int:
     from trbvh.drjit_kernels.build import BuildConfig, build
     from trbvh.plugin.triangles import scene_triangles
 
-    from .rays import primary_rays
+    from .rays import primary_rays, random_rays
 
     lines = [
         "| scene | statistic | auto | SAH off | SAH on | refs on / off | work off | work on "
-        "| on vs off | auto vs best |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| on vs off | auto vs best | random rays: work off | work on | on vs off |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, scene in tqdm(_scenes(args.paths), desc="bench-split", disable=None):
         st = scene_triangles(scene)
         rays = primary_rays(scene, args.rays)
-        res = {}
+        rand = random_rays(st.positions, st.indices, args.random_rays)
+        res, r_work = {}, {}
         for mode in ("off", "on", "auto"):
             bvh = build(st.positions, st.indices, BuildConfig(split=mode))
             res[mode] = (bvh.report, _work(bvh, rays))
+            r_work[mode] = _work(bvh, rand)
         (off, w_off), (on, w_on), (auto, w_auto) = res["off"], res["on"], res["auto"]
         best = min(w_off, w_on)
         lines.append(
             f"| {name} | {auto['split_statistic']:.3f} | {auto['split']} | {off['sah']:.2f} | "
             f"{on['sah']:.2f} | {on['references'] / off['references']:.2f} | {w_off:.1f} | "
-            f"{w_on:.1f} | {100 * (w_on / w_off - 1):+.0f}% | {100 * (w_auto / best - 1):+.0f}% |"
+            f"{w_on:.1f} | {100 * (w_on / w_off - 1):+.0f}% | {100 * (w_auto / best - 1):+.0f}% | "
+            f"{r_work['off']:.1f} | {r_work['on']:.1f} | "
+            f"{100 * (r_work['on'] / r_work['off'] - 1):+.0f}% |"
         )
     print("\n".join(lines))
-    print("\nwork = mean nodes visited + triangles tested per primary ray (our traversal)")
+    print(
+        "\nwork = mean nodes visited + triangles tested per ray (our traversal): primary rays "
+        "of the scene camera, and random rays from outside aimed at random triangles"
+    )
     return 0

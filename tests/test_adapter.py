@@ -183,9 +183,11 @@ def test_trace_cli_random_rays_agree_with_mitsuba(tmp_path, capsys, width):
 
 
 def test_bench_split_on_builtin_scenes(capsys):
-    assert cli.main(["bench-split", "--rays", "256"]) == 0
+    assert cli.main(["bench-split", "--rays", "256", "--random-rays", "256"]) == 0
     out = capsys.readouterr().out
     assert "| cornell-box |" in out and "| terrain-spheres |" in out
+    row = next(r for r in out.splitlines() if r.startswith("| cornell-box |"))
+    assert len(row.strip("|").split("|")) == 13  # incl. the random-ray columns
 
 
 def test_trace_cli_bad_input(tmp_path):
