@@ -74,13 +74,21 @@ def load_scene(path: str, res: tuple[int, int] | None = None):
     return scene, params, time.perf_counter() - t0
 
 
-def prepare_accel(scene, name: str) -> float:
-    """Build (and cache for the integrators) the accel ``name``; returns build seconds."""
+def prepare_accel(scene, name: str, split: str = "off") -> float:
+    """Build (and cache for the integrators) the accel ``name``; returns build seconds.
+    ``split``: the TRBVH builder's pre-splitting (``BuildConfig.split``)."""
     from trbvh.plugin.accel import make_accel
     from trbvh.plugin.integrators import set_accel
 
-    accel = make_accel(scene, name)
-    set_accel(scene, accel)
+    if split != "off" and name != "trbvh":
+        raise ValueError(f"--split {split} needs --accel trbvh (Embree builds its own BVH)")
+    if name == "trbvh":
+        from trbvh.drjit_kernels.build import BuildConfig
+
+        accel = make_accel(scene, name, config=BuildConfig(split=split))
+    else:
+        accel = make_accel(scene, name)
+    set_accel(scene, accel, split)
     return float(accel.build_time_s)
 
 
@@ -101,10 +109,10 @@ def render(scene, integrator: dict, spp: int | None, seed: int = 0) -> tuple[np.
     return img[..., :3] if img.shape[-1] > 3 else img, seconds
 
 
-def integrator_dict(kind: str, accel: str, params: dict[str, Any]) -> dict:
+def integrator_dict(kind: str, accel: str, params: dict[str, Any], split: str = "off") -> dict:
     if kind == "stats":
-        return {"type": "trbvh_stats", "accel": accel}
-    return {"type": "trbvh_path", "accel": accel, **params}
+        return {"type": "trbvh_stats", "accel": accel, "split": split}
+    return {"type": "trbvh_path", "accel": accel, "split": split, **params}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -114,6 +122,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--spp", type=int, default=None, help="samples per pixel (scene's if unset)")
     p.add_argument("--res", type=int, nargs=2, metavar=("W", "H"), default=None)
     p.add_argument("--integrator", choices=("path", "stats"), default="path")
+    p.add_argument(
+        "--split",
+        choices=("off", "on", "auto"),
+        default="off",
+        help="pre-splitting of the TRBVH build (default off)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output .exr")
     p.add_argument("--json", action="store_true", help="print timings as JSON")
@@ -124,13 +138,14 @@ def run(args: argparse.Namespace) -> int:
     from .images import write_exr
 
     scene, params, load_s = load_scene(args.scene, tuple(args.res) if args.res else None)
-    build_s = prepare_accel(scene, args.accel)
-    integ = integrator_dict(args.integrator, args.accel, params)
+    build_s = prepare_accel(scene, args.accel, args.split)
+    integ = integrator_dict(args.integrator, args.accel, params, args.split)
     img, render_s = render(scene, integ, args.spp, args.seed)
     write_exr(args.out, img)
     report = {
         "scene": args.scene,
         "accel": args.accel,
+        "split": args.split,
         "integrator": args.integrator,
         "resolution": [int(img.shape[1]), int(img.shape[0])],
         "load_s": load_s,

@@ -19,26 +19,32 @@ _CACHE: OrderedDict[tuple[int, str], tuple[Any, Any]] = OrderedDict()
 _CACHE_SIZE = 4
 
 
-def get_accel(scene: mi.Scene, name: str) -> TrbvhAccel | MitsubaAccel:
-    """The accel ``name`` for ``scene``, built once and reused by every render pass.
+def get_accel(scene: mi.Scene, name: str, split: str = "off") -> TrbvhAccel | MitsubaAccel:
+    """The accel ``name`` for ``scene``, built once and reused by every render pass;
+    ``split``: the TRBVH builder's pre-splitting (``BuildConfig.split``).
 
     Keyed by ``id(scene)``; ``mi.Scene`` takes no weak references, so the cache holds the
     scene itself (which also keeps the id from being reused) and only the last few.
     """
-    key = (id(scene), name)
+    key = (id(scene), name, split)
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key][1]
-    accel = make_accel(scene, name)
+    if name == "trbvh":
+        from trbvh.drjit_kernels.build import BuildConfig
+
+        accel = make_accel(scene, name, config=BuildConfig(split=split))
+    else:
+        accel = make_accel(scene, name)
     _CACHE[key] = (scene, accel)
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
     return accel
 
 
-def set_accel(scene: mi.Scene, accel: TrbvhAccel | MitsubaAccel) -> None:
+def set_accel(scene: mi.Scene, accel: TrbvhAccel | MitsubaAccel, split: str = "off") -> None:
     """Use a prebuilt ``accel`` for ``scene`` (e.g. to time the build separately)."""
-    _CACHE[(id(scene), accel.name)] = (scene, accel)
+    _CACHE[(id(scene), accel.name, split)] = (scene, accel)
 
 
 def _mis_weight(pdf_a, pdf_b):
@@ -55,6 +61,15 @@ def _accel_name(props: mi.Properties) -> str:
     return name
 
 
+def _split(props: mi.Properties, accel: str) -> str:
+    split = props.get("split", "off")
+    if split not in ("off", "on", "auto"):
+        raise ValueError(f"split must be 'off', 'on' or 'auto', not {split!r}")
+    if split != "off" and accel != "trbvh":
+        raise ValueError(f"split={split!r} needs accel='trbvh' (Embree builds its own BVH)")
+    return split
+
+
 class TrbvhPathIntegrator(mi.SamplingIntegrator):
     r"""Path tracer (``trbvh_path``): Mitsuba's ``path`` with a selectable accel.
 
@@ -64,6 +79,12 @@ class TrbvhPathIntegrator(mi.SamplingIntegrator):
        - |string|
        - Which ray queries to use: ``'trbvh'`` (our BVH, default) or ``'mitsuba'``
          (the scene's own Embree queries), so renders can be compared with all else equal.
+     * - split
+       - |string|
+       - Triangle pre-splitting of the TRBVH build: ``'off'`` (default), ``'on'`` or
+         ``'auto'`` (``BuildConfig.split``). Splitting lowers the work of incoherent rays on
+         most scenes of the corpus while it raises that of camera rays on half of them
+         (README, ``trbvh bench-split``).
      * - max_depth
        - |int|
        - Longest path depth (-1: unbounded; 1: only directly visible emission). Default -1,
@@ -91,6 +112,7 @@ class TrbvhPathIntegrator(mi.SamplingIntegrator):
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
         self.accel_name = _accel_name(props)
+        self.split = _split(props, self.accel_name)
         max_depth = int(props.get("max_depth", -1))
         if max_depth < -1:
             raise ValueError("max_depth must be -1 (unbounded) or >= 0")
@@ -101,7 +123,7 @@ class TrbvhPathIntegrator(mi.SamplingIntegrator):
         self.hide_emitters = bool(props.get("hide_emitters", False))
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        accel = get_accel(scene, self.accel_name)
+        accel = get_accel(scene, self.accel_name, self.split)
         if self.max_depth == 0:
             return mi.Spectrum(0.0), mi.Bool(False), []
         state = (
@@ -188,7 +210,8 @@ class TrbvhPathIntegrator(mi.SamplingIntegrator):
 
     def to_string(self) -> str:
         return (
-            f"TrbvhPathIntegrator[accel={self.accel_name!r}, max_depth={self.max_depth}, "
+            f"TrbvhPathIntegrator[accel={self.accel_name!r}, split={self.split!r}, "
+            f"max_depth={self.max_depth}, "
             f"rr_depth={self.rr_depth}, hide_emitters={self.hide_emitters}]"
         )
 
@@ -202,6 +225,9 @@ class TrbvhStatsIntegrator(mi.SamplingIntegrator):
        - |string|
        - ``'trbvh'`` (default). With ``'mitsuba'`` the image is black: Embree exposes
          no statistics.
+     * - split
+       - |string|
+       - Pre-splitting of the TRBVH build, as in ``trbvh_path``. Default ``'off'``.
 
     Output channels, per pixel, averaged over its samples (use a ``box`` reconstruction
     filter to keep pixels separate): R = internal BVH nodes visited (box-pair tests),
@@ -211,9 +237,10 @@ class TrbvhStatsIntegrator(mi.SamplingIntegrator):
     def __init__(self, props: mi.Properties) -> None:
         super().__init__(props)
         self.accel_name = _accel_name(props)
+        self.split = _split(props, self.accel_name)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        accel = get_accel(scene, self.accel_name)
+        accel = get_accel(scene, self.accel_name, self.split)
         nodes, tris = accel.primary_counters(mi.Ray3f(ray), active)
         value = mi.Color3f(mi.Float(nodes), mi.Float(tris), 0.0)
         return mi.Spectrum(value), mi.Bool(active), []
@@ -222,7 +249,7 @@ class TrbvhStatsIntegrator(mi.SamplingIntegrator):
         return []
 
     def to_string(self) -> str:
-        return f"TrbvhStatsIntegrator[accel={self.accel_name!r}]"
+        return f"TrbvhStatsIntegrator[accel={self.accel_name!r}, split={self.split!r}]"
 
 
 def register() -> None:

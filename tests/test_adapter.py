@@ -239,6 +239,13 @@ def test_render_and_compare_cli(tmp_path, capsys):
     for name in ("ours", "mitsuba", "absdiff", "stats"):
         assert (tmp_path / "c" / f"{name}.exr").is_file()
     assert cli.main(["render", str(tmp_path / "missing.xml"), "--out", str(out)]) == 2
+    capsys.readouterr()
+    split = ["render", str(xml), "--spp", "2", "--res", "16", "12", "--split", "on", "--json"]
+    assert cli.main([*split, "--out", str(tmp_path / "s.exr")]) == 0
+    assert json.loads(capsys.readouterr().out)["split"] == "on"
+    bad = [*split, "--accel", "mitsuba", "--out", str(tmp_path / "b.exr")]
+    assert cli.main(bad) == 2 and not (tmp_path / "b.exr").exists()
+    assert "needs --accel trbvh" in capsys.readouterr().err
 
 
 @needs_builder
@@ -257,3 +264,19 @@ def test_shared_scene_trace_agrees_with_mitsuba():
     ta = acc.ray_intersect_preliminary(mi.Ray3f(ray)).t.numpy()
     tb = ref.ray_intersect_preliminary(mi.Ray3f(ray)).t.numpy()
     assert (np.isfinite(ta) == np.isfinite(tb)).mean() > 0.999
+
+
+def test_path_integrator_split_option():
+    from trbvh.plugin.integrators import get_accel
+
+    scene = small_cornell()
+    integ = mi.load_dict({"type": "trbvh_path", "split": "on", "max_depth": 6})
+    on = np.array(mi.render(scene, integrator=integ, spp=4, seed=1))
+    off = render(scene, "trbvh")
+    assert frac_within(on, off) >= 0.999  # same image, another tree
+    refs = {s: dr.width(get_accel(scene, "trbvh", s).bvh.ref_tri) for s in ("off", "on")}
+    assert refs["on"] > refs["off"]
+    with pytest.raises(Exception, match="split must be"):
+        mi.load_dict({"type": "trbvh_path", "split": "sometimes"})
+    with pytest.raises(Exception, match="needs accel='trbvh'"):
+        mi.load_dict({"type": "trbvh_stats", "accel": "mitsuba", "split": "on"})
