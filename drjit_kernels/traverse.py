@@ -37,10 +37,14 @@ child boxes per node fetch, children sorted by entry distance (a sorting network
 pushed far to near; data read as 64-bit gathers (a gather costs about one load per lane
 whatever its width, measured); by default the while-while loop of Aila & Laine 2009 (an
 inner node loop until every lane of the packet holds a leaf, then an inner triangle loop),
-which beat the single combined loop above. ``OPTS`` holds the lever switches the
-benchmark compares (issue 4 note). Counters: ``nodes`` = node fetches, ``boxes`` = child
-boxes tested (2 per binary node, non-empty slots of a wide one), ``tris`` = triangle
-tests, ``iters`` = loop trips of the ray (all loops together).
+which beat the single combined loop above. Any-hit queries visit leaf children first
+(``_node_step``). Evaluated closest-hit queries on incoherent rays take persistent lanes
+(``use_persistent``, ``_traverse_persistent``): a shared ray queue keeps every lane of a
+packet busy; calls inside symbolic loops (Mitsuba integrators) use the plain loop.
+``OPTS`` holds the lever switches the benchmark compares (README lever table).
+Counters: ``nodes`` = node fetches, ``boxes`` = child boxes tested (2 per binary node,
+non-empty slots of a wide one), ``tris`` = triangle tests, ``iters`` = loop trips of the
+ray (all loops together).
 """
 
 from __future__ import annotations
