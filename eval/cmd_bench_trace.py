@@ -11,10 +11,11 @@ one's best (the machine is shared: ratios are what count, absolute Mrays/s are n
 Both calls return Mitsuba types (``PreliminaryIntersection3f`` / ``Bool``), so per-call
 overheads of the adapter are part of our time, as they would be in an integrator.
 
-Statistics (closest hit, from a separate counting run): mean box tests (``nodes``: one per
-child box tested, whatever the node width) and triangle tests per ray, and SIMD
-efficiency = mean loop iterations per ray / mean iterations per 16-lane packet (1.0 when
-all rays of a packet need the same number of trips).
+Statistics (closest hit, from a separate counting run of the plain loop): mean box tests
+(``nodes``: one per child box tested, whatever the node width) and triangle tests per
+ray, SIMD efficiency = mean loop iterations per ray / mean iterations per 16-lane packet
+(1.0 when all rays of a packet need the same number of trips), and which loop the
+closest-hit query took (``traverse.use_persistent``: plain or persistent lanes).
 """
 
 from __future__ import annotations
@@ -171,6 +172,7 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     t_m = np.asarray(theirs_c()[0])
     row["hit_agree"] = float(np.mean(np.isfinite(t_o) == np.isfinite(t_m)))
     if accel.bvh is not None:
+        row["persistent"] = traverse.use_persistent(accel.bvh, ray.d, False, False)
         h = traverse.intersect(
             accel.bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, counters=True, active=active
         )
@@ -212,16 +214,17 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
 def table(rows: list[dict]) -> str:
     head = (
         "| scene | rays | closest ours Mrays/s | Mitsuba | ratio | any-hit ours | Mitsuba "
-        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. |"
+        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | closest-hit loop |"
     )
-    lines = [head, "|---|---|" + "---:|" * 11]
+    lines = [head, "|---|---|" + "---:|" * 11 + "---|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['set']} {r['rays'] / 1e6:.2f}M | {r['mrays_ours_c']:.2f} "
             f"| {r['mrays_mi_c']:.2f} | {r['ratio_c']:.2f} | {r['mrays_ours_a']:.2f} "
             f"| {r['mrays_mi_a']:.2f} | {r['ratio_a']:.2f} | {r.get('nodes', 0):.1f} "
             f"| {r.get('boxes', 0):.1f} "
-            f"| {r.get('tris', 0):.1f} | {r.get('iters', 0):.1f} | {r.get('simd_eff', 0):.2f} |"
+            f"| {r.get('tris', 0):.1f} | {r.get('iters', 0):.1f} | {r.get('simd_eff', 0):.2f} "
+            f"| {'persistent' if r.get('persistent') else 'plain'} |"
         )
     if rows:
         rc = np.exp(np.mean([np.log(r["ratio_c"]) for r in rows]))

@@ -302,3 +302,17 @@ def test_adapter_persistent_lanes_match_plain_loop(persistent, monkeypatch):
     have = [got.t.numpy(), got.prim_index.numpy(), got.shape_index.numpy()]
     for a, b in zip(want, have, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_bench_trace_cli_rows(capsys):
+    args = ["bench-trace", "cornell-box", "--rays", "2000", "--repeat", "1", "--json"]
+    assert cli.main(args) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["set"] for r in rows] == ["primary", "diffuse", "random"]
+    for r in rows:
+        assert r["hit_agree"] >= 0.999 and r["mrays_ours_c"] > 0 and r["mrays_mi_a"] > 0
+        assert 0 < r["simd_eff"] <= 1 and r["nodes"] > 0
+        assert r["persistent"] is False  # a 36-triangle tree: the plain loop
+    from trbvh.eval.cmd_bench_trace import table
+
+    assert "| plain |" in table(rows)
