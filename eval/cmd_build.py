@@ -20,7 +20,8 @@ def add_build_options(p: argparse.ArgumentParser) -> None:
         "--split",
         choices=["auto", "on", "off"],
         default=d.split,
-        help="triangle pre-splitting (auto: decided per scene)",
+        help="triangle pre-splitting (default off; auto: keep the split tree where its "
+        "SAH is >1%% lower)",
     )
     p.add_argument(
         "--split-beta",
