@@ -23,7 +23,6 @@ from .fit import fit, recost_nodes
 from .layout import Bvh
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
-from .sah import sah_cost
 from .split import AUTO_THRESHOLD, presplit, split_statistic
 from .treelet import MAX_LEAVES, restructure
 from .treelet_lane import restructure_lane
@@ -232,18 +231,28 @@ def _round_plan(tree: WorkTree, gamma: int) -> list:
     return plan
 
 
-def optimise_rounds(tree: WorkTree, cfg: BuildConfig, timer: _Timer, report: dict) -> None:
-    """Treelet rounds; each visits nodes deepest level first so descendants come first."""
+def optimise_rounds(
+    tree: WorkTree,
+    cfg: BuildConfig,
+    timer: _Timer,
+    report: dict,
+    first: int = 0,
+    last: int | None = None,
+) -> bool:
+    """Treelet rounds ``first .. last - 1`` (default: all); each visits nodes deepest
+    level first so descendants come first. Returns True when the rounds ended for good
+    (gamma past the triangle count, or a round below ``min_gain``)."""
     cm = cfg.cost_model()
     decisions = report["decisions"]
     n_total = tree.n
-    gamma = cfg.treelet
-    rounds_run = 0
+    gamma = cfg.treelet << first
+    rounds_run = report.get("rounds_run", 0)
     prev = root_sah(tree)
-    for r in range(cfg.rounds):
+    for r in range(first, cfg.rounds if last is None else min(last, cfg.rounds)):
         if gamma > n_total:
             decisions.append(f"round {r + 1} skipped: gamma={gamma} exceeds {n_total} triangles")
-            break
+            report["rounds_run"] = rounds_run
+            return True
         rewritten = tree.m.UInt32(0)
         for level, roots in reversed(_round_plan(tree, gamma)):
             recost_nodes(tree, level, cm, cfg.freeze)
@@ -264,9 +273,11 @@ def optimise_rounds(tree: WorkTree, cfg: BuildConfig, timer: _Timer, report: dic
         prev = sah
         if gain < cfg.min_gain and r + 1 < cfg.rounds:
             decisions.append(f"rounds stopped: gain {gain:.2e} below min_gain {cfg.min_gain}")
-            break
+            report["rounds_run"] = rounds_run
+            return True
         gamma *= 2
     report["rounds_run"] = rounds_run
+    return False
 
 
 def root_sah(tree: WorkTree) -> float:
@@ -320,15 +331,31 @@ def _tree_bvh(
     hi, triangle id); ``ctx`` = (cfg, timer, bounds, nf). Writes the tree's SAH, depth,
     rounds and decisions into ``report``. ``split``: pieces of one triangle that end in
     one leaf are merged."""
-    cfg, timer, bounds, nf = ctx
-    ref_lo, ref_hi, ref_of = refs
-    tree, perm = _initial_tree(m, ref_lo, ref_hi, cfg, timer)
+    tree, perm, _ = _grow(m, refs, ctx, report)
+    return _finish(m, pos, idx, tree, perm, refs, ctx, report, split)
+
+
+def _grow(m: Any, refs: tuple, ctx: tuple, report: dict, last: int | None = None) -> tuple:
+    """Radix tree, fit and treelet rounds up to ``last`` over ``refs``: (tree, the
+    references' sorted order, whether the rounds ended for good)."""
+    cfg, timer, _, _ = ctx
+    tree, perm = _initial_tree(m, refs[0], refs[1], cfg, timer)
     levels = fit(tree, cfg.cost_model(), cfg.freeze)
     timer.lap("fit")
     report["sah_initial"] = root_sah(tree)
     report["dp"] = cfg.dp_mode()
     report["depth_initial"] = len(levels)
-    optimise_rounds(tree, cfg, timer, report)
+    done = optimise_rounds(tree, cfg, timer, report, last=last)
+    return tree, perm, done
+
+
+def _finish(
+    m: Any, pos: Any, idx: Any, tree: WorkTree, perm: Any, refs: tuple, ctx: tuple,
+    report: dict, split: bool,
+) -> Bvh:  # fmt: skip
+    """Collapse and flat layout of an optimised ``tree`` (see ``_tree_bvh``)."""
+    cfg, timer, bounds, nf = ctx
+    ref_of = refs[2]
     report["sah"] = root_sah(tree)
     out = collapse(tree, cfg.cost_model())
     tri_of = dr.gather(m.UInt32, ref_of, perm)
@@ -354,40 +381,48 @@ def _tree_bvh(
 
 
 def _choose_by_sah(m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, report: dict):
-    """``split='auto'`` past the statistic: build the tree without and with splitting
-    and keep the pre-split one only where its layout SAH is lower by more than
-    ``AUTO_MIN_SAH_GAIN``.
+    """``split='auto'`` past the statistic: grow the tree without and with splitting
+    through the first treelet round, keep the pre-split one only where its SAH is then
+    lower by more than ``AUTO_MIN_SAH_GAIN``, and finish only the kept one.
 
-    Why two builds: on ../shared/scenes no statistic of the triangles separates the
+    Why two trees: on ../shared/scenes no statistic of the triangles separates the
     scenes that splitting helps from those it hurts (README): splitting axis-aligned
     triangles (walls, floors made of quads) raises the SAH, the pieces of both triangles
-    of a quad still span the quad, while the same splits pay off in other rooms. The SAH of
-    the two finished trees does separate them, at the price of a second build.
+    of a quad still span the quad, while the same splits pay off in other rooms. Why after
+    one round: the LBVH's SAH does not predict the outcome (classroom: 8.3 split vs 18.9
+    unsplit before the rounds, 5.3 vs 3.4 after), while the SAH after round one made the
+    same choice as the finished trees' layout SAH on all 15 corpus scenes past the
+    statistic (measured), at ~60% of a second build instead of 100%.
     """
     cfg, timer, bounds, nf = ctx
     tri = dr.arange(m.UInt32, nf)
+    refs_off = (lo, hi, tri)
     rep_off = {"decisions": []}
-    bvh_off = _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, rep_off, False)
-    refs, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
+    grown_off = _grow(m, refs_off, ctx, rep_off, last=1)
+    refs_on, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
     timer.lap("split")
     rep_on = {"decisions": []}
-    bvh_on = _tree_bvh(m, pos, idx, refs, ctx, rep_on, True)
-    sah_off, sah_on = sah_cost(bvh_off), sah_cost(bvh_on)
+    grown_on = _grow(m, refs_on, ctx, rep_on, last=1)
+    sah_off, sah_on = root_sah(grown_off[0]), root_sah(grown_on[0])
     on = sah_on < (1.0 - AUTO_MIN_SAH_GAIN) * sah_off
     stat = report["split_statistic"]
     reason = (
         f"auto: importance-weighted excess box area {stat:.3f} >= {AUTO_THRESHOLD}; "
-        f"layout SAH {sah_on:.4g} with splitting vs {sah_off:.4g} without "
+        f"SAH after treelet round 1 {sah_on:.4g} with splitting vs {sah_off:.4g} without "
         f"(splitting kept where > {100 * AUTO_MIN_SAH_GAIN:g}% lower)"
     )
     report.update(split="on" if on else "off", split_reason=reason)
     report["split_candidates"] = {"off": sah_off, "on": sah_on, "on_added": res.added}
     if on:
         report.update(split_added=res.added, split_stats=res.stats)
-    chosen = rep_on if on else rep_off
+    (tree, perm, done), refs, chosen = (
+        (grown_on, refs_on, rep_on) if on else (grown_off, refs_off, rep_off)
+    )
+    if not done:
+        optimise_rounds(tree, cfg, timer, chosen, first=1)
     report["decisions"].extend(chosen.pop("decisions"))
     report.update(chosen)
-    return bvh_on if on else bvh_off
+    return _finish(m, pos, idx, tree, perm, refs, ctx, report, on)
 
 
 def _split_and_build(

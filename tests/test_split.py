@@ -355,9 +355,10 @@ def test_splitting_axis_aligned_quads_raises_sah_and_auto_keeps_it_off() -> None
     auto = build(pos, idx, BuildConfig(split="auto"))
     r = auto.report
     assert r["split_statistic"] >= AUTO_THRESHOLD  # the statistic alone would split
-    assert r["split"] == "off" and "layout SAH" in r["split_reason"]
-    assert sah_cost(auto) == pytest.approx(off, rel=1e-6)
-    assert r["split_candidates"]["on"] == pytest.approx(on, rel=1e-6)
+    assert r["split"] == "off" and "after treelet round 1" in r["split_reason"]
+    assert sah_cost(auto) == pytest.approx(off, rel=1e-6)  # the finished 'off' tree
+    on_r1 = build(pos, idx, BuildConfig(split="on", rounds=1)).report["sah"]
+    assert r["split_candidates"]["on"] == pytest.approx(on_r1, rel=1e-6)
 
 
 def test_auto_keeps_splitting_where_it_lowers_sah() -> None:
@@ -375,4 +376,8 @@ def test_auto_keeps_splitting_where_it_lowers_sah() -> None:
     r = auto.report
     assert r["split"] == "on" and r["split_added"] > 0
     assert sah_cost(auto) < (1 - AUTO_MIN_SAH_GAIN) * off
-    assert r["split_candidates"]["off"] == pytest.approx(off, rel=1e-6)
+    on = build(pos, idx, BuildConfig(split="on"))
+    assert sah_cost(auto) == pytest.approx(sah_cost(on), rel=1e-6)  # the finished 'on' tree
+    assert auto.report["rounds_run"] == on.report["rounds_run"]
+    off_r1 = build(pos, idx, BuildConfig(split="off", rounds=1)).report["sah"]
+    assert r["split_candidates"]["off"] == pytest.approx(off_r1, rel=1e-6)
