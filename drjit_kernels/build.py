@@ -53,13 +53,12 @@ class BuildConfig:
     ``freeze``: replay the per-level kernels with ``dr.freeze`` instead of re-tracing.
     ``split``: triangle pre-splitting (``split.py``): ``'on'``, ``'off'`` (default) or
     ``'auto'``: off where ``split.split_statistic`` is below ``AUTO_THRESHOLD`` (scanned
-    meshes, no second build), otherwise both trees are built and the pre-split one kept
-    only where its layout SAH is lower by more than ``AUTO_MIN_SAH_GAIN`` (README:
-    never a higher SAH than ``'off'``; up to ~2x the build time on the scenes past the
-    statistic); ``split_beta``: the budget, extra references per triangle. The default
-    is ``'off'`` because ``'auto'``'s second build doubles the build time on most scenes
-    (2.0-2.6x Mitsuba's build instead of ~1x) for ray-count gains on a third of the
-    corpus; pass ``'auto'`` when a render traces many rays per build.
+    meshes, no second tree), otherwise both trees are grown through treelet round one
+    and only the kept one is finished (``_choose_by_sah``; ~1.6x the build time on the
+    scenes past the statistic); ``split_beta``: the budget, extra references per
+    triangle. The default is ``'off'`` because ``'auto'``'s second tree costs 1.6-3.1x
+    Mitsuba's build instead of ~1x for ray-count gains on a third of the corpus; pass
+    ``'auto'`` when a render traces many rays per build.
     """
 
     treelet: int = 7
