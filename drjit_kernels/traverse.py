@@ -240,12 +240,12 @@ def _edges64(T: _Types, p):
     )
 
 
-def _pop(T: _Types, stack, sp, mask, size: int | None = None):
+def _pop(T: _Types, stack, sp, mask, size: int):
     """Pop into a new ``cur`` where ``mask``: NONE if the stack is empty. ``size``: the
     stack's (power-of-two) size, for the wrapped index of ``_slot``."""
     has = mask & (sp > 0)
     sp = dr.select(has, sp - 1, sp)
-    val = stack.read(sp if size is None else _slot(sp, size), has)
+    val = stack.read(_slot(sp, size), has)
     return dr.select(has, val, T.UInt32(NONE)), sp
 
 
@@ -257,6 +257,22 @@ def _slot(i, size: int):
     stack was replayed (from the in-memory or on-disk cache) for a tree that needs 64,
     and overflowed (segfaults in multi-scene runs; test_wide.py reproduces it)."""
     return i & (size - 1)
+
+
+def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
+    """Rays that can be traced: finite origin/direction/tmin, tmin <= tmax, tmax not NaN."""
+    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
+    return ok & dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
+
+
+def _unhit(mask, ref, any_hit: bool):
+    """``mask``, less the lanes of any-hit queries that have found their hit."""
+    return mask & (ref == NONE) if any_hit else mask
+
+
+def _alive(cur, tc, te, ref, any_hit: bool):
+    """Lanes with a node or triangles still to visit."""
+    return _unhit((cur != NONE) | (tc < te), ref, any_hit)
 
 
 def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
@@ -272,8 +288,7 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
     lfirst, lcount = T.UInt32(bvh.leaf_first), T.UInt32(bvh.leaf_count)
     verts = T.Float(bvh.ref_verts)
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
-    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
-    ok &= dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
+    ok = _ray_ok(T, ray, d, t0, active)
     zero = dr.zeros(T.UInt32, n)  # a per-lane zero, never a width-1 literal (Local trap)
     state = (
         dr.select(ok, zero + bvh.root, NONE),  # cur
@@ -291,8 +306,7 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
     )
 
     def cond(cur, sp, stack, tc, te, t, ref, u, v, nn, nt, ni):
-        alive = (cur != NONE) | (tc < te)
-        return alive & (ref == NONE) if any_hit else alive
+        return _alive(cur, tc, te, ref, any_hit)
 
     def body(cur, sp, stack, tc, te, t, ref, u, v, nn, nt, ni):
         in_node = (tc >= te) & (cur != NONE)
@@ -303,9 +317,9 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
         first = tn0 <= tn1
         near, far = dr.select(first, c0, c1), dr.select(first, c1, c0)
         both = h0 & h1
-        stack.write(far, sp, inner & both)
+        stack.write(far, _slot(sp, STACK_SIZE), inner & both)
         sp = dr.select(inner & both, sp + 1, sp)
-        popped, sp = _pop(T, stack, sp, inner & ~h0 & ~h1)
+        popped, sp = _pop(T, stack, sp, inner & ~h0 & ~h1, STACK_SIZE)
         nxt = dr.select(both, near, dr.select(h0, c0, dr.select(h1, c1, popped)))
         cur = dr.select(inner, nxt, cur)
         leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
@@ -313,7 +327,7 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
         first_ref = dr.gather(T.UInt32, lfirst, lid, leaf)
         tc = dr.select(leaf, first_ref, tc)
         te = dr.select(leaf, first_ref + dr.gather(T.UInt32, lcount, lid, leaf), te)
-        popped, sp = _pop(T, stack, sp, leaf)
+        popped, sp = _pop(T, stack, sp, leaf, STACK_SIZE)
         cur = dr.select(leaf, popped, cur)
 
         tri = tc < te
@@ -570,12 +584,6 @@ def _wide_types(wb, o) -> _Types:
     return T
 
 
-def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
-    """Rays that can be traced: finite origin/direction/tmin, tmin <= tmax, tmax not NaN."""
-    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
-    return ok & dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
-
-
 def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node):
     """One wide node visit of lanes ``in_node``; ``st`` = [cur, sp, stack, tc, te, t, nn,
     nb], updated in place. A lane that reaches a leaf loads its triangle range and pops
@@ -650,8 +658,7 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
 
     def ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
-        go = (tc >= te) & (cur != NONE)
-        return go & (ref == NONE) if any_hit else go
+        return _unhit((tc >= te) & (cur != NONE), ref, any_hit)
 
     def nbody(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
         s = [cur, sp, stack, tc, te, t, nn, nb]
@@ -664,8 +671,7 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
     )
 
     def tcond(tc, te, t, ref, u, v, nt, ni):
-        on = tc < te
-        return on & (ref == NONE) if any_hit else on
+        return _unhit(tc < te, ref, any_hit)
 
     def tbody(tc, te, t, ref, u, v, nt, ni):
         s = [tc, te, t, ref, u, v, nt]
@@ -676,11 +682,6 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
         (tc, te, t, ref, u, v, nt, ni), tcond, tbody, label="trbvh_tris"
     )
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
-
-
-def _alive(cur, tc, te, ref, any_hit: bool):
-    go = (cur != NONE) | (tc < te)
-    return go & (ref == NONE) if any_hit else go
 
 
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
