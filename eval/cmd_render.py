@@ -80,14 +80,7 @@ def prepare_accel(scene, name: str, split: str = "off") -> float:
     from trbvh.plugin.accel import make_accel
     from trbvh.plugin.integrators import set_accel
 
-    if split != "off" and name != "trbvh":
-        raise ValueError(f"--split {split} needs --accel trbvh (Embree builds its own BVH)")
-    if name == "trbvh":
-        from trbvh.drjit_kernels.build import BuildConfig
-
-        accel = make_accel(scene, name, config=BuildConfig(split=split))
-    else:
-        accel = make_accel(scene, name)
+    accel = make_accel(scene, name, split)
     set_accel(scene, accel, split)
     return float(accel.build_time_s)
 

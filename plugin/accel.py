@@ -218,8 +218,28 @@ class MitsubaAccel:
 ACCELS = {"trbvh": TrbvhAccel, "mitsuba": MitsubaAccel}
 
 
-def make_accel(scene: mi.Scene, name: str = "trbvh", **kw: Any) -> TrbvhAccel | MitsubaAccel:
-    """Build the accel called ``name`` ('trbvh' or 'mitsuba') over ``scene``."""
+SPLITS = ("off", "on", "auto")
+
+
+def check_split(split: str, name: str) -> str:
+    """``split`` (the TRBVH build's pre-splitting, ``BuildConfig.split``) for accel
+    ``name``; ValueError for an unknown value or a split asked of Mitsuba's accel."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be 'off', 'on' or 'auto', not {split!r}")
+    if split != "off" and name != "trbvh":
+        raise ValueError(f"split={split!r} needs accel 'trbvh' (Embree builds its own BVH)")
+    return split
+
+
+def make_accel(
+    scene: mi.Scene, name: str = "trbvh", split: str = "off", **kw: Any
+) -> TrbvhAccel | MitsubaAccel:
+    """Build the accel called ``name`` ('trbvh' or 'mitsuba') over ``scene``; ``split``:
+    pre-splitting of the TRBVH build (see ``check_split``)."""
     if name not in ACCELS:
         raise ValueError(f"unknown accel {name!r}: choose one of {sorted(ACCELS)}")
+    if check_split(split, name) != "off":
+        from trbvh.drjit_kernels.build import BuildConfig
+
+        kw["config"] = BuildConfig(split=split)
     return ACCELS[name](scene, **kw)

@@ -13,7 +13,7 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 
-from .accel import MitsubaAccel, TrbvhAccel, make_accel
+from .accel import MitsubaAccel, TrbvhAccel, check_split, make_accel
 
 _CACHE: OrderedDict[tuple[int, str], tuple[Any, Any]] = OrderedDict()
 _CACHE_SIZE = 4
@@ -30,12 +30,7 @@ def get_accel(scene: mi.Scene, name: str, split: str = "off") -> TrbvhAccel | Mi
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key][1]
-    if name == "trbvh":
-        from trbvh.drjit_kernels.build import BuildConfig
-
-        accel = make_accel(scene, name, config=BuildConfig(split=split))
-    else:
-        accel = make_accel(scene, name)
+    accel = make_accel(scene, name, split)
     _CACHE[key] = (scene, accel)
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
@@ -62,12 +57,7 @@ def _accel_name(props: mi.Properties) -> str:
 
 
 def _split(props: mi.Properties, accel: str) -> str:
-    split = props.get("split", "off")
-    if split not in ("off", "on", "auto"):
-        raise ValueError(f"split must be 'off', 'on' or 'auto', not {split!r}")
-    if split != "off" and accel != "trbvh":
-        raise ValueError(f"split={split!r} needs accel='trbvh' (Embree builds its own BVH)")
-    return split
+    return check_split(props.get("split", "off"), accel)  # checked when the scene loads
 
 
 class TrbvhPathIntegrator(mi.SamplingIntegrator):

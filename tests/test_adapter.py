@@ -245,7 +245,7 @@ def test_render_and_compare_cli(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["split"] == "on"
     bad = [*split, "--accel", "mitsuba", "--out", str(tmp_path / "b.exr")]
     assert cli.main(bad) == 2 and not (tmp_path / "b.exr").exists()
-    assert "needs --accel trbvh" in capsys.readouterr().err
+    assert "needs accel 'trbvh'" in capsys.readouterr().err
 
 
 @needs_builder
@@ -278,7 +278,7 @@ def test_path_integrator_split_option():
     assert refs["on"] > refs["off"]
     with pytest.raises(Exception, match="split must be"):
         mi.load_dict({"type": "trbvh_path", "split": "sometimes"})
-    with pytest.raises(Exception, match="needs accel='trbvh'"):
+    with pytest.raises(Exception, match="needs accel 'trbvh'"):
         mi.load_dict({"type": "trbvh_stats", "accel": "mitsuba", "split": "on"})
 
 
