@@ -156,19 +156,11 @@ def test_trace_good_input_writes_output(tmp_path: Path, capsys) -> None:
 # Mitsuba's loaders); strict=True makes the suite notice when one gets fixed.
 
 
-def test_build_scene_with_nan_shape(tmp_path: Path, capsys) -> None:
+@pytest.mark.parametrize("bad_ply", [nan_ply, oob_ply], ids=["nan", "out_of_range"])
+def test_build_scene_names_bad_shape(tmp_path: Path, capsys, bad_ply) -> None:
     xml = write_scene(
         tmp_path / "s.xml",
-        {"good": write_ply(tmp_path / "ok.ply", TRI, [(0, 1, 2)]), "badmesh": nan_ply(tmp_path)},
-    )
-    rc, err = run_cli(capsys, "build", xml)
-    assert rc == 2 and "badmesh" in err
-
-
-def test_build_scene_oob_names_shape(tmp_path: Path, capsys) -> None:
-    xml = write_scene(
-        tmp_path / "s.xml",
-        {"good": write_ply(tmp_path / "ok.ply", TRI, [(0, 1, 2)]), "badmesh": oob_ply(tmp_path)},
+        {"good": write_ply(tmp_path / "ok.ply", TRI, [(0, 1, 2)]), "badmesh": bad_ply(tmp_path)},
     )
     rc, err = run_cli(capsys, "build", xml)
     assert rc == 2 and "badmesh" in err

@@ -57,8 +57,9 @@ def oracle_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple | None:
 # --- helpers ---------------------------------------------------------------------------
 
 
-def _run(tris: np.ndarray, **kw) -> tuple[SplitResult, np.ndarray, np.ndarray, tuple, tuple, int]:
-    """presplit on a (F, 3, 3) float32 soup; returns result, numpy boxes, grid, s_max."""
+def _inputs(tris: np.ndarray) -> tuple:
+    """A (F, 3, 3) soup as split.py takes it: (pos, idx, box lo, box hi, grid lo, grid hi),
+    the grid being the bounds of the triangle boxes."""
     tris = np.asarray(tris, dtype=np.float32)
     nf = len(tris)
     pos = m.Float(tris.ravel())
@@ -66,6 +67,13 @@ def _run(tris: np.ndarray, **kw) -> tuple[SplitResult, np.ndarray, np.ndarray, t
     lo, hi = triangle_boxes(m, pos, idx, nf)
     glo = tuple(float(dr.min(c)[0]) for c in lo)
     ghi = tuple(float(dr.max(c)[0]) for c in hi)
+    return pos, idx, lo, hi, glo, ghi
+
+
+def _run(tris: np.ndarray, **kw) -> tuple[SplitResult, np.ndarray, np.ndarray, tuple, tuple, int]:
+    """presplit on a (F, 3, 3) float32 soup; returns result, numpy boxes, grid, s_max."""
+    nf = len(tris)
+    pos, idx, lo, hi, glo, ghi = _inputs(tris)
     r = presplit(pos, idx, lo, hi, glo, ghi, **kw)
     s_max = math.floor(kw.get("beta", 0.3) * nf)
     return (
@@ -307,13 +315,7 @@ def test_split_statistic_separates() -> None:
     stiff = np.concatenate([small, big])
 
     def stat(t: np.ndarray) -> float:
-        nf = len(t)
-        pos = m.Float(t.ravel())
-        idx = m.UInt32(np.arange(3 * nf, dtype=np.uint32))
-        lo, hi = triangle_boxes(m, pos, idx, nf)
-        glo = tuple(float(dr.min(c)[0]) for c in lo)
-        ghi = tuple(float(dr.max(c)[0]) for c in hi)
-        return split_statistic(pos, idx, lo, hi, glo, ghi)
+        return split_statistic(*_inputs(t))
 
     assert stat(small) < AUTO_THRESHOLD < stat(stiff)
 
