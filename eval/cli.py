@@ -23,6 +23,7 @@ COMMANDS = [
     "stress",
     "bench_trace",
     "bench_split",
+    "bench_levers",
 ]
 
 

@@ -316,3 +316,16 @@ def test_bench_trace_cli_rows(capsys):
     from trbvh.eval.cmd_bench_trace import table
 
     assert "| plain |" in table(rows)
+
+
+def test_bench_levers_cli(capsys):
+    args = ["bench-levers", "cornell-box", "", "persistent=1,any_order=near", "quantised=1",
+            "--rays", "2000", "--repeat", "1", "--sets", "random", "--clock", "cpu"]  # fmt: skip
+    assert cli.main(args) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| cornell-box")]
+    assert len(rows) == 3
+    assert all(r.rstrip(" |").endswith("| 0") for r in rows)  # every variant: same hits
+    from trbvh.drjit_kernels import traverse
+
+    assert traverse.OPTS["persistent"] == "auto"  # switches restored
+    assert cli.main(["bench-levers", "cornell-box", "warp=9", "--rays", "100"]) == 2

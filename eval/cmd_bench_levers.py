@@ -1,0 +1,121 @@
+"""``trbvh bench-levers``: A/B of the traversal's lever switches in one process.
+
+``traverse.OPTS`` holds the switches (loop structure, persistent lanes, any-hit child
+order, quantised nodes, ray sorting...). Each variant is a comma-separated list of
+``key=value`` overrides (an empty string: the defaults). For every ray set, Mitsuba's
+queries and every variant run ``--repeat`` times in turn, the best of each kept, so all
+variants see the same machine state; ratios are to Mitsuba's time in the same run.
+``--clock cpu`` times process CPU time instead of wall time: steadier when other jobs share
+the machine (it sums all threads, Embree's included). Every variant's hits are checked
+against the first variant's (``diff`` = rays whose t or occlusion differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench-levers", help="A/B of traversal lever switches (traverse.OPTS)")
+    p.add_argument("scene", help="a built-in scene name, a scene .xml or a folder holding one")
+    p.add_argument("variants", nargs="*", default=[""], help="key=value[,key=value] each")
+    p.add_argument("--sets", default="primary,diffuse,random", help="comma-separated ray sets")
+    p.add_argument("--rays", type=int, default=1_000_000, help="rays per set")
+    p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    p.set_defaults(func=run)
+
+
+def _parse(variant: str, opts: dict) -> dict:
+    out = dict(opts)
+    for kv in filter(None, variant.split(",")):
+        key, sep, val = kv.partition("=")
+        if not sep or key not in opts:
+            raise ValueError(f"bad lever {kv!r}: use key=value with key in {sorted(opts)}")
+        out[key] = val
+    return out
+
+
+def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
+    """Best time of Mitsuba's and of every variant's queries on ``rays``, and each
+    variant's disagreements with the first one: {(who, 'c'|'a'): s, ('diff', v): n}."""
+    import drjit as dr
+    import mitsuba as mi
+    from trbvh.drjit_kernels import traverse
+
+    from .rays import _mi_ray
+
+    ray, on = _mi_ray(rays), mi.Bool(True)
+    dr.eval(ray)
+    ours = {
+        "c": lambda: acc.ray_intersect_preliminary(ray, on).t,
+        "a": lambda: acc.ray_test(ray, on),
+    }
+    theirs = {
+        "c": lambda: scene.ray_intersect_preliminary(ray, active=on).t,
+        "a": lambda: scene.ray_test(ray, active=on),
+    }
+
+    def timed(fn) -> float:
+        dr.sync_thread()
+        t0 = clock()
+        dr.eval(fn())
+        dr.sync_thread()
+        return clock() - t0
+
+    out, ref = {}, None
+    for v, opts in variants.items():  # warm-up, and the agreement check
+        traverse.OPTS.update(opts)
+        got = [np.asarray(q()) for q in ours.values()]
+        ref = ref or got
+        out["diff", v] = sum(int(np.sum(a != b)) for a, b in zip(got, ref, strict=True))
+    for _ in range(max(1, repeat)):
+        for k, fn in theirs.items():
+            out["mi", k] = min(out.get(("mi", k), np.inf), timed(fn))
+        for v, opts in variants.items():
+            traverse.OPTS.update(opts)
+            for k, fn in ours.items():
+                out[v, k] = min(out.get((v, k), np.inf), timed(fn))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import drjit as dr
+    from trbvh.drjit_kernels import traverse
+    from trbvh.drjit_kernels.wide import collapse
+    from trbvh.plugin.accel import DEFAULT_WIDTH, TrbvhAccel, default_builder
+    from trbvh.plugin.triangles import scene_triangles
+
+    from .cmd_bench_trace import load_scenes
+    from .rays import ray_sets
+
+    base = dict(traverse.OPTS)
+    variants = {v: _parse(v, base) for v in args.variants or [""]}
+    ((name, scene),) = load_scenes([args.scene])
+    st = scene_triangles(scene)
+    # Quantised nodes as well, so the 'quantised' switch has something to read.
+    wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
+    acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
+    sets = ray_sets(scene, st.positions, st.indices, args.rays)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    print("| scene | rays | variant | closest ratio | ms | any-hit ratio | ms | diff |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
+    try:
+        for s in [x.strip() for x in args.sets.split(",") if x.strip()]:
+            b = _bench_set(scene, acc, sets[s], variants, args.repeat, clock)
+            for v in variants:
+                print(
+                    f"| {name} | {s} {len(sets[s]):,} | {v or 'defaults'} "
+                    f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.0f} "
+                    f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.0f} "
+                    f"| {b['diff', v]} |"
+                )
+    finally:
+        traverse.OPTS.clear()
+        traverse.OPTS.update(base)
+    print(f"\nclock: {args.clock}; ratio = Mitsuba's time / ours (same run); threads: "
+          f"{dr.thread_count()}")  # fmt: skip
+    return 0
