@@ -23,7 +23,7 @@ from .fit import fit, recost_nodes
 from .layout import Bvh
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
-from .split import AUTO_THRESHOLD, presplit, split_statistic
+from .split import AUTO_THRESHOLD, MAX_SPLITS_PER_TRIANGLE, presplit, split_statistic
 from .treelet import MAX_LEAVES, restructure
 from .treelet_lane import restructure_lane
 from .work_tree import CostModel, WorkTree, area, depth_levels
@@ -56,7 +56,8 @@ class BuildConfig:
     meshes, no second tree), otherwise both trees are grown through treelet round one
     and only the kept one is finished (``_choose_by_sah``; ~1.6x the build time on the
     scenes past the statistic); ``split_beta``: the budget, extra references per
-    triangle. The default is ``'off'`` because ``'auto'``'s second tree costs 1.6-3.1x
+    triangle; ``split_max``: splits per triangle at most (not in the paper, see
+    split.py). The default is ``'off'`` because ``'auto'``'s second tree costs 1.6-3.1x
     Mitsuba's build instead of ~1x for ray-count gains on a third of the corpus; pass
     ``'auto'`` when a render traces many rays per build.
     """
@@ -73,6 +74,7 @@ class BuildConfig:
     freeze: bool = True
     split: str = "off"
     split_beta: float = 0.3
+    split_max: int = MAX_SPLITS_PER_TRIANGLE
 
     def cost_model(self) -> CostModel:
         return CostModel(self.ci, self.ct, self.max_leaf)
@@ -88,6 +90,8 @@ class BuildConfig:
             raise ValueError(f"split must be 'auto', 'on' or 'off', got {self.split!r}")
         if self.split_beta < 0:
             raise ValueError(f"split_beta must be >= 0, got {self.split_beta}")
+        if self.split_max < 1:
+            raise ValueError(f"split_max must be >= 1, got {self.split_max}")
         if self.dp not in ("auto", "warp", "lane"):
             raise ValueError(f"dp must be 'auto', 'warp' or 'lane', got {self.dp!r}")
 
@@ -319,7 +323,9 @@ def _refs(
 
 def _split_refs(pos: Any, idx: Any, lo: list, hi: list, bounds: tuple, cfg: BuildConfig) -> tuple:
     """The pre-split references (boxes, triangle ids) and the split stats."""
-    res = presplit(pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta)
+    res = presplit(
+        pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta, max_splits=cfg.split_max
+    )
     return (res.lo, res.hi, res.tri), res
 
 

@@ -241,8 +241,10 @@ def split_statistic(pos: Any, idx: Any, lo: list, hi: list, grid_lo: Any, grid_h
     return float(dr.sum(excess)[0]) / total if total > 0 else 0.0
 
 
-def _splits(m: Any, p: Any, s_max: int, rounds: int) -> tuple[Any, float, int, int]:
-    """s_t = floor(D p_t) with the largest D found under sum s_t <= s_max.
+def _splits(
+    m: Any, p: Any, s_max: int, rounds: int, cap: int = MAX_SPLITS_PER_TRIANGLE
+) -> tuple[Any, float, int, int]:
+    """s_t = min(floor(D p_t), cap) with the largest D found under sum s_t <= s_max.
 
     Returns (s, D, sum s, rounds run). The bracket [D_min, D_max] is the paper's; each
     round probes one D and keeps the half-bracket that still contains the answer, as
@@ -261,7 +263,7 @@ def _splits(m: Any, p: Any, s_max: int, rounds: int) -> tuple[Any, float, int, i
 
     def count(d: float) -> tuple[Any, int]:
         d_ = dr.opaque(type(p), d)  # opaque: a literal D would compile a kernel per probe
-        s = m.UInt32(dr.minimum(dr.floor(d_ * p), float(MAX_SPLITS_PER_TRIANGLE)))
+        s = m.UInt32(dr.minimum(dr.floor(d_ * p), float(cap)))
         return s, int(dr.sum(m.Float64(s))[0])
 
     d_lo, d_hi = s_max / total_p, (s_max + n_pos) / total_p
@@ -390,8 +392,10 @@ def presplit(
     x: float = 2.0,
     y: float = 1.0 / 3.0,
     bisection_rounds: int = 6,
+    max_splits: int = MAX_SPLITS_PER_TRIANGLE,
 ) -> SplitResult:
-    """Split triangles within a budget of ``beta * F`` extra references (module doc).
+    """Split triangles within a budget of ``beta * F`` extra references (module doc),
+    at most ``max_splits`` per triangle.
 
     ``pos``: flat Float (3V); ``idx``: flat UInt32 (3F); ``lo``/``hi``: 3 Float arrays,
     the triangle boxes; ``grid_lo``/``grid_hi``: the Morton grid box (scene bounds).
@@ -405,7 +409,7 @@ def presplit(
 
     excess, _, ok = _weighted_excess(m, pos, idx, lo, hi, grid, x)
     p = dr.select(ok, dr.power(excess, y), 0.0)
-    s, d, s_sum, rounds_run = _splits(m, p, s_max, bisection_rounds)
+    s, d, s_sum, rounds_run = _splits(m, p, s_max, bisection_rounds, max_splits)
     dr.eval(s)
 
     out_lo = [[] for _ in range(3)]

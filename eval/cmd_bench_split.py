@@ -20,6 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="*", help="scenes or folders (default: built-in scenes)")
     p.add_argument("--rays", type=int, default=64 * 64, help="primary rays per scene")
     p.add_argument("--random-rays", type=int, default=16384, help="random rays per scene")
+    p.add_argument(
+        "--max-splits",
+        type=int,
+        default=None,
+        help="splits per triangle at most (BuildConfig.split_max; default 4)",
+    )
     p.set_defaults(func=run)
 
 
@@ -53,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     from .rays import primary_rays, random_rays
 
+    cap = {} if args.max_splits is None else {"split_max": args.max_splits}
+
     lines = [
         "| scene | statistic | auto | SAH off | SAH on | refs on / off | work off | work on "
         "| on vs off | auto vs best | random rays: work off | work on | on vs off |",
@@ -64,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         rand = random_rays(st.positions, st.indices, args.random_rays)
         res, r_work = {}, {}
         for mode in ("off", "on", "auto"):
-            bvh = build(st.positions, st.indices, BuildConfig(split=mode))
+            bvh = build(st.positions, st.indices, BuildConfig(split=mode, **cap))
             res[mode] = (bvh.report, _work(bvh, rays))
             r_work[mode] = _work(bvh, rand)
         (off, w_off), (on, w_on), (auto, w_auto) = res["off"], res["on"], res["auto"]

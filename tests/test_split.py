@@ -383,3 +383,18 @@ def test_auto_keeps_splitting_where_it_lowers_sah() -> None:
     assert auto.report["rounds_run"] == on.report["rounds_run"]
     off_r1 = build(pos, idx, BuildConfig(split="off", rounds=1)).report["sah"]
     assert r["split_candidates"]["off"] == pytest.approx(off_r1, rel=1e-6)
+
+
+def test_split_max_caps_pieces_per_triangle() -> None:
+    from trbvh.drjit_kernels.build import BuildConfig, build
+
+    tris = _soup(300, 13, long_frac=0.5)
+    r1, *_ = _run(tris, max_splits=1)
+    r4, *_ = _run(tris, max_splits=4)
+    per1 = np.bincount(np.asarray(r1.tri), minlength=len(tris))
+    assert per1.max() <= 2 and r4.added >= r1.added  # one split: at most two pieces
+    pos, idx = tris.reshape(-1, 3), np.arange(3 * len(tris), dtype=np.uint32).reshape(-1, 3)
+    rep = build(pos, idx, BuildConfig(split="on", split_max=1)).report
+    assert rep["split_added"] == r1.added
+    with pytest.raises(ValueError, match="split_max"):
+        BuildConfig(split_max=0).check()
