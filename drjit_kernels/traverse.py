@@ -63,7 +63,9 @@ STACK_SIZE = 128
 # per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes (needs
 # a WideBvh built with quantised=True); sort_rays: Morton-sort rays before tracing;
 # persistent: "0" / "1" / "auto" (see ``use_persistent``); any_order: child order of
-# any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first).
+# any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
+# planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
+# "select" (gather all six planes, then select).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -71,6 +73,7 @@ OPTS = {
     "quantised": "0",
     "persistent": "auto",
     "any_order": "leaves",
+    "planes": "octant",
 }
 LLVM_BLOCK = 16384  # lanes per work unit of Dr.Jit's LLVM thread pool (measured)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -492,6 +495,8 @@ def _split64(T: _Types, x):
 
 def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """Test the ``w`` child boxes of wide ``node``: (hit, tnear) per slot."""
+    if OPTS["planes"] == "octant":
+        return _wide_boxes_octant(T, box, ray, node, tmax, w, active)
     planes = []  # planes[p][slot]
     for p in range(6):
         vals = []
@@ -511,6 +516,30 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
             tf = _smin((far - ray.o[k]) * ray.inv[k], tf)
         hits.append(tn <= tf * BOX_FAR_SCALE)
         tns.append(tn)
+    return hits, tns
+
+
+def _wide_boxes_octant(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
+    """``_wide_boxes`` gathering each axis's near and far planes directly: the plane's
+    offset comes from the ray's direction sign, so the per-slot selects go away."""
+    base, half = (3 * w) * node, w // 2
+    hits, tns = None, None
+    for k in range(3):
+        near_off = dr.select(ray.neg[k], (k + 3) * half, k * half)
+        far_off = dr.select(ray.neg[k], k * half, (k + 3) * half)
+        near, far = [], []
+        for q in range(half):
+            near += _split64(T, dr.gather(T.UInt64, box, base + near_off + q, active))
+            far += _split64(T, dr.gather(T.UInt64, box, base + far_off + q, active))
+        tn_k = [(x - ray.o[k]) * ray.inv[k] for x in near]
+        tf_k = [(x - ray.o[k]) * ray.inv[k] for x in far]
+        if tns is None:  # NaN (0*inf) first, so the select-based min/max drop it
+            tns = [_smax(a, ray.tmin) for a in tn_k]
+            hits = [_smin(b, tmax) for b in tf_k]
+        else:
+            tns = [_smax(a, tn) for a, tn in zip(tn_k, tns, strict=True)]
+            hits = [_smin(b, tf) for b, tf in zip(tf_k, hits, strict=True)]
+    hits = [tn <= tf * BOX_FAR_SCALE for tn, tf in zip(tns, hits, strict=True)]
     return hits, tns
 
 

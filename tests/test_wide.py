@@ -226,3 +226,32 @@ def test_any_hit_child_orders_agree():
         traverse.OPTS.update(old)
     assert np.array_equal(out["near"], out["leaves"])
     assert np.array_equal(out["leaves"], closest[4])  # any hit <=> a closest hit exists
+
+
+@pytest.mark.parametrize("w", [2, 4, 8])
+def test_plane_gathers_agree(w):
+    """Near/far planes gathered by direction sign (``planes=octant``) give the same hits
+    as gathering all six and selecting, also for axis-aligned rays whose origin lies on
+    a slab plane (the 0 * inf = NaN case)."""
+    rng = np.random.default_rng(30 + w)
+    pos, idx = soup(rng, 600)
+    pos = np.round(pos * 8) / 8  # many box planes on a 1/8 grid
+    wb = wide.collapse(median_split_bvh(pos, idx), w)
+    rays = random_rays(rng, 2000)
+    axis = np.arange(len(rays)) % 3
+    rays[::2, 3:6] = 0.0
+    rays[::2, 3 + axis[::2]] = rng.choice([-1.0, 1.0], len(rays[::2]))
+    rays[::2, 0:3] = np.round(rays[::2, 0:3] * 8) / 8  # origins on the grid planes
+    old = dict(traverse.OPTS)
+    out = {}
+    try:
+        traverse.OPTS["persistent"] = "0"
+        for planes in ("select", "octant"):
+            traverse.OPTS["planes"] = planes
+            hit = trace(wb, rays, counters=True)
+            out[planes] = (hit.t.numpy(), _prims(hit), hit.nodes.numpy(), occluded(wb, rays))
+    finally:
+        traverse.OPTS.update(old)
+    for a, b in zip(out["select"], out["octant"], strict=True):
+        assert np.array_equal(a, b)
+    assert np.isfinite(out["octant"][0]).sum() > 100
