@@ -75,7 +75,7 @@ OPTS = {
     "any_order": "leaves",
     "planes": "octant",
 }
-LLVM_BLOCK = 16384  # lanes per work unit of Dr.Jit's LLVM thread pool (measured)
+LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
 NONE = 0xFFFFFFFF  # "no reference": empty stack / finished ray; also prim on a miss
 _EPS = 2.0**-24
@@ -831,9 +831,10 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     rays = [_pack(T, f[2 * j], f[2 * j + 1]) for j in range(4)]
     res = [dr.zeros(T.UInt64, n), dr.zeros(T.UInt64, n)]
     dr.eval(rays, res)
-    # Dr.Jit's LLVM backend hands each thread blocks of LLVM_BLOCK lanes and runs a
-    # block's packets one after another: with one block per thread, the first packet of
-    # each block drains the shared queue and the others find it empty.
+    # Dr.Jit's LLVM backend makes one block per thread for kernels of up to 2 * LLVM_BLOCK
+    # lanes per thread and runs a block's packets one after another: the first packet of
+    # each block drains the shared queue and the others find it empty, so each thread
+    # gets one persistent packet.
     lanes = max(1, min(n, LLVM_BLOCK * max(1, dr.thread_count())))
     counter = dr.zeros(T.UInt32, 1)
     zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
