@@ -96,6 +96,19 @@ def _dp(m: Any, arrays: tuple, leaves: list, n: int, model: tuple) -> tuple[list
     return copt, split, [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
 
 
+def _as_local(values: list, like: Any) -> Any:
+    """``values`` (one register per subset, ``None`` where unused) as a per-lane local
+    array, so the write-back reads entry ``s`` with one indexed load. A select chain over
+    all 2^n subsets per read (12 reads for n = 7) kept every table entry live to the end
+    of the kernel and cost 2.2x the DP itself (conference, measured)."""
+    t = type(next(v for v in values if v is not None))
+    out = dr.alloc_local(t, len(values), dr.zeros(t, dr.width(like)))
+    for s, v in enumerate(values):
+        if v is not None:
+            out[s] = v
+    return out
+
+
 def _chain(values: list, s: Any, first: int) -> Any:
     """values[s] for a per-lane s (registers cannot be indexed dynamically)."""
     out = values[first]
@@ -120,18 +133,28 @@ def _union(leaf_data: list, s: Any) -> tuple[list, list, Any]:
     return lo, hi, count
 
 
-def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) -> Any:
-    m = module_of(roots)
-    leaves, internal = _form(m, arrays, roots, n, ni)
-    copt, split, leaf_data = _dp(m, arrays, leaves, n, model)
+def _write_targets(n: int) -> list:
+    """Which tree array each write-back value goes to (index into ``restructure_lane``'s
+    ``arrays``), in the order ``_rebuild`` produces them: per internal node its two
+    children, then (except the treelet root) its box and count, then its cost."""
+    out = []
+    for j in range(n - 1):
+        out += [0, 0] + ([1, 4, 2, 5, 3, 6, 7] if j > 0 else []) + [8]
+    return out
+
+
+def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> list:
+    """The optimal topology, top-down from the root subset: (value, index) per write, in
+    ``_write_targets`` order."""
+    copt, split, leaf_data = dp
     size = 1 << n
-    rewrite = copt[size - 1] < dr.gather(m.Float, arrays[8], roots)
+    split_at, copt_at = _as_local(split, roots), _as_local(copt, roots)
     slot_set = [(roots & 0) + (size - 1)] + [roots & 0 for _ in range(n - 2)]
     nxt = (roots & 0) + 1
     writes = []
     for j in range(n - 1):
         s, node = slot_set[j], internal[j]
-        p = _chain(split, s, 3)
+        p = split_at[s]
         for side, sub in enumerate((p, s ^ p)):
             single = dr.popcnt(sub) == 1
             as_leaf = _chain(leaves, dr.tzcnt(sub), 0)
@@ -140,17 +163,39 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
                 as_node = dr.select(nxt == k, internal[k], as_node)
             for k in range(1, n - 1):
                 slot_set[k] = dr.select(~single & (nxt == k), sub, slot_set[k])
-            writes.append((0, dr.select(single, as_leaf, as_node), 2 * node + side))
+            writes.append((dr.select(single, as_leaf, as_node), 2 * node + side))
             nxt = dr.select(single, nxt, nxt + 1)
         if j > 0:  # the treelet root keeps its box and count, only its cost changes
             lo, hi, count = _union(leaf_data, s)
             for k in range(3):
-                writes += [(1 + k, lo[k], node), (4 + k, hi[k], node)]
-            writes.append((7, count, node))
-        writes.append((8, _chain(copt, s, 3), node))
-    targets = [w[0] for w in writes]
-    values = [w[1] for w in writes]
-    index = [w[2] for w in writes]
+                writes += [(lo[k], node), (hi[k], node)]
+            writes.append((count, node))
+        writes.append((copt_at[s], node))
+    return writes
+
+
+def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) -> Any:
+    m = module_of(roots)
+    leaves, internal = _form(m, arrays, roots, n, ni)
+    dp = _dp(m, arrays, leaves, n, model)
+    rewrite = dp[0][(1 << n) - 1] < dr.gather(m.Float, arrays[8], roots)
+    targets = _write_targets(n)
+    types = [m.UInt32 if t in (0, 7) else m.Float for t in targets]
+
+    # The write-back runs in a symbolic ``if`` on ``rewrite``: packets with no improved
+    # treelet skip it (most of them in later rounds), and its local arrays are real
+    # per-lane memory only in a symbolic region (outside one, Dr.Jit emulates them with
+    # evaluated arrays).
+    def rebuild(_):
+        writes = _rebuild(roots, n, leaves, internal, dp)
+        return tuple(v for w in writes for v in w)
+
+    def keep(_):  # never scattered (the mask is ``rewrite``); same types as rebuild's
+        width = dr.width(roots)
+        return tuple(dr.zeros(x, width) for t in types for x in (t, m.UInt32))
+
+    flat = dr.if_stmt((rewrite,), rewrite, rebuild, keep, label="trbvh_treelet_write")
+    values, index = list(flat[0::2]), list(flat[1::2])
     dr.eval(values, index, rewrite)
     return targets, values, index, rewrite
 
@@ -158,9 +203,6 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
 # Scatters stay outside the frozen function: inside it, the recording holds references
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
-_frozen = dr.freeze(_lane_restructure, warn_after=1000)
-
-
 def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any) -> None:
     for target, value, idx in zip(targets, values, index, strict=True):
         dr.scatter(arrays[target], value, idx, mask)
