@@ -11,11 +11,12 @@ one's best (the machine is shared: ratios are what count, absolute Mrays/s are n
 Both calls return Mitsuba types (``PreliminaryIntersection3f`` / ``Bool``), so per-call
 overheads of the adapter are part of our time, as they would be in an integrator.
 
-Statistics (closest hit, from a separate counting run of the plain loop): mean box tests
-(``nodes``: one per child box tested, whatever the node width) and triangle tests per
-ray, SIMD efficiency = mean loop iterations per ray / mean iterations per 16-lane packet
-(1.0 when all rays of a packet need the same number of trips), and which loop the
-closest-hit query took (``traverse.use_persistent``: plain or persistent lanes).
+Statistics (from separate counting runs of the plain loop): per closest-hit ray the mean
+node fetches (``nodes``), child boxes tested (``boxes``, whatever the node width),
+triangle tests and loop trips, SIMD efficiency = mean loop iterations per ray / mean
+iterations per 16-lane packet (1.0 when all rays of a packet need the same number of
+trips), and which loop the closest-hit query took (``traverse.use_persistent``: plain or
+persistent lanes); per any-hit ray the mean node fetches and triangle tests.
 """
 
 from __future__ import annotations
@@ -179,7 +180,12 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
         nodes, tris, iters = (np.asarray(x) for x in (h.nodes, h.tris, h.iters))
         if traverse.sorts_rays(accel.bvh):  # packets are formed in the sorted order
             iters = iters[np.asarray(traverse.ray_order(accel.bvh, ray.o, ray.d))]
+        _, any_nodes, any_tris = traverse.occluded(
+            accel.bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, counters=True, active=active
+        )
         row |= {
+            "any_nodes": float(np.asarray(any_nodes).mean()),
+            "any_tris": float(np.asarray(any_tris).mean()),
             "nodes": float(nodes.mean()),
             "boxes": float(np.asarray(h.boxes).mean()),
             "tris": float(tris.mean()),
@@ -214,9 +220,10 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
 def table(rows: list[dict]) -> str:
     head = (
         "| scene | rays | closest ours Mrays/s | Mitsuba | ratio | any-hit ours | Mitsuba "
-        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | closest-hit loop |"
+        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | closest-hit loop "
+        "| any-hit nodes/ray | any-hit tris/ray |"
     )
-    lines = [head, "|---|---|" + "---:|" * 11 + "---|"]
+    lines = [head, "|---|---|" + "---:|" * 11 + "---|---:|---:|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['set']} {r['rays'] / 1e6:.2f}M | {r['mrays_ours_c']:.2f} "
@@ -224,7 +231,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['mrays_mi_a']:.2f} | {r['ratio_a']:.2f} | {r.get('nodes', 0):.1f} "
             f"| {r.get('boxes', 0):.1f} "
             f"| {r.get('tris', 0):.1f} | {r.get('iters', 0):.1f} | {r.get('simd_eff', 0):.2f} "
-            f"| {'persistent' if r.get('persistent') else 'plain'} |"
+            f"| {'persistent' if r.get('persistent') else 'plain'} "
+            f"| {r.get('any_nodes', 0):.1f} | {r.get('any_tris', 0):.1f} |"
         )
     if rows:
         rc = np.exp(np.mean([np.log(r["ratio_c"]) for r in rows]))

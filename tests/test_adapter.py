@@ -313,6 +313,8 @@ def test_bench_trace_cli_rows(capsys):
         assert r["hit_agree"] >= 0.999 and r["mrays_ours_c"] > 0 and r["mrays_mi_a"] > 0
         assert 0 < r["simd_eff"] <= 1 and r["nodes"] > 0
         assert r["persistent"] is False  # a 36-triangle tree: the plain loop
+        # any hit stops at its first hit: on average less work than the closest hit
+        assert 0 < r["any_nodes"] <= r["nodes"] and r["any_tris"] <= r["tris"]
     from trbvh.eval.cmd_bench_trace import table
 
     assert "| plain |" in table(rows)
