@@ -256,15 +256,15 @@ def optimise_rounds(
             decisions.append(f"round {r + 1} skipped: gamma={gamma} exceeds {n_total} triangles")
             report["rounds_run"] = rounds_run
             return True
-        rewritten = tree.m.UInt32(0)
+        rewritten = dr.zeros(tree.m.UInt32, 1)
         for level, roots in reversed(_round_plan(tree, gamma)):
             recost_nodes(tree, level, cm, cfg.freeze)
             if len(roots):
                 if cfg.dp_mode() == "lane":
                     model = (cm.ci, cm.ct, cm.max_leaf)
-                    rewritten += restructure_lane(tree, roots, cfg.treelet, model, cfg.freeze)
+                    restructure_lane(tree, roots, cfg.treelet, model, rewritten, cfg.freeze)
                 else:
-                    rewritten += restructure(tree, roots, cfg.treelet, cm)
+                    restructure(tree, roots, cfg.treelet, cm, rewritten)
         rounds_run += 1
         timer.lap(f"round{r + 1}")
         sah = root_sah(tree)

@@ -371,12 +371,13 @@ def _warp_dp(leaves: TreeletLeaves, cm: CostModel) -> tuple[Any, Any]:
     return lookup, root_costs(leaves, tab, cm)
 
 
-def restructure(tree: WorkTree, roots: Any, n: int, cm: CostModel) -> Any:
-    """Restructure the treelets of ``roots`` (disjoint, 32 lanes each); returns how
-    many were rewritten (a 1-element UInt32)."""
+def restructure(tree: WorkTree, roots: Any, n: int, cm: CostModel, tally: Any) -> None:
+    """Restructure the treelets of ``roots`` (disjoint, 32 lanes each), adding how many
+    were rewritten to ``tally`` (a 1-element UInt32)."""
     leaves, internal = form_treelets(tree, roots, n)
     lookup, root_cost = _warp_dp(leaves, cm)
-    return dr.count(reassemble(tree, roots, internal, leaves, lookup, root_cost))
+    rewritten = reassemble(tree, roots, internal, leaves, lookup, root_cost)
+    dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, rewritten, mode=dr.ReduceMode.Local)
 
 
 def optimal_treelet_costs(

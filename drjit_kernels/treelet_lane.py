@@ -224,25 +224,30 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
 # Scatters stay outside the frozen function: inside it, the recording holds references
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
-def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any) -> None:
+def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any, tally: Any) -> None:
     for target, value, idx in zip(targets, values, index, strict=True):
         dr.scatter(arrays[target], value, idx, mask)
-    dr.eval(arrays)
+    # Counted in the same kernel as the writes (a dr.count per level was two more
+    # launches); 'Local' = one atomic per packet (the default mode added a memset and a
+    # copy per level): 4,326 -> 4,108 launches per conference build.
+    dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, mask, mode=dr.ReduceMode.Local)
+    dr.eval(arrays, tally)
 
 
 _frozen = dr.freeze(_lane_restructure, warn_after=1000)
 
 
-def restructure_lane(tree: Any, roots: Any, n: int, model: tuple, freeze: bool = True) -> Any:
-    """Restructure the treelets of ``roots`` (one lane each); returns how many were
-    rewritten (a 1-element UInt32). ``model`` = (ci, ct, max_leaf)."""
+def restructure_lane(
+    tree: Any, roots: Any, n: int, model: tuple, tally: Any, freeze: bool = True
+) -> None:
+    """Restructure the treelets of ``roots`` (one lane each), adding how many were
+    rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf)."""
     arrays = [tree.child, *tree.lo, *tree.hi, tree.count, tree.cost]
     fn = _frozen if freeze else _lane_restructure
     targets, values, index, rewrite = fn(
         tuple(arrays), roots, n, tree.opaque(tree.n_internal), model
     )
-    _scatter(arrays, targets, values, index, rewrite)
-    return dr.count(rewrite)
+    _scatter(arrays, targets, values, index, rewrite, tally)
 
 
 def lane_root_costs(leaves: Any, cm: Any) -> Any:

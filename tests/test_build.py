@@ -102,13 +102,18 @@ def _arrays(bvh) -> list[np.ndarray]:
 @pytest.mark.parametrize("case", ["random", "shared_centroid", "half_duplicated", "needles"])
 def test_warp_and_lane_dp_build_identical_trees(case: str) -> None:
     pos, idx = random_soup(3000, seed=7) if case == "random" else CASES[case](True)
-    trees = [
-        _arrays(build(pos, idx, BuildConfig(dp=dp, freeze=f)))
+    bvhs = [
+        build(pos, idx, BuildConfig(dp=dp, freeze=f))
         for dp, f in (("warp", False), ("lane", False), ("lane", True))
     ]
+    trees = [_arrays(b) for b in bvhs]
     for arrays in trees[1:]:
         for x, y in zip(trees[0], arrays, strict=True):
             assert np.array_equal(x, y)
+    # the per-round tallies of rewritten treelets (counted inside the scatter kernels)
+    decisions = [b.report["decisions"] for b in bvhs]
+    assert decisions[0] == decisions[1] == decisions[2]
+    assert any(" 0 treelets" not in d and "treelets rewritten" in d for d in decisions[0])
 
 
 def test_deterministic_across_runs_and_threads() -> None:
