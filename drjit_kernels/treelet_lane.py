@@ -225,12 +225,17 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
 def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any, tally: Any) -> None:
-    for target, value, idx in zip(targets, values, index, strict=True):
-        dr.scatter(arrays[target], value, idx, mask)
-    # Counted in the same kernel as the writes (a dr.count per level was two more
-    # launches); 'Local' = one atomic per packet (the default mode added a memset and a
-    # copy per level): 4,326 -> 4,108 launches per conference build.
-    dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, mask, mode=dr.ReduceMode.Local)
+    def write(mask):
+        for target, value, idx in zip(targets, values, index, strict=True):
+            dr.scatter(arrays[target], value, idx)
+        # 'Local' = one atomic per packet (the default mode added a memset and a copy)
+        dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, mode=dr.ReduceMode.Local)
+        return ()
+
+    # One symbolic region, so all writes are one kernel: evaluated scatters into one
+    # array flush that array's pending writes first (one kernel per write into child,
+    # lo, hi...), and a dr.count per level was two more launches.
+    dr.if_stmt((mask,), mask, write, lambda mask: (), label="trbvh_treelet_scatter")
     dr.eval(arrays, tally)
 
 
