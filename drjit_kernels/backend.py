@@ -53,3 +53,26 @@ def concat(parts: list) -> Any:
         offset += dr.width(p)
     dr.eval(out)
     return out
+
+
+def scatter_group(writes: list, mask: Any, label: str = "trbvh_scatters") -> None:
+    """The scatters ``writes`` where ``mask``, as one kernel (the caller evaluates the
+    targets). Each write is ``(target, value, index)`` or ``(target, value, index, op)``
+    for a ``dr.ReduceOp`` (reduced per packet first, ``ReduceMode.Local``).
+
+    An evaluated ``dr.scatter`` into an array that already has a pending scatter first
+    flushes that one (measured: six scatters into one array = six kernels), so a level of
+    the builder writing a dozen values into ``child`` paid a dozen launches. Recorded in a
+    symbolic ``if`` they become one kernel. ``mask`` must be a per-lane Bool array: with a
+    literal one, Dr.Jit runs the branch in evaluated mode and the flushes come back.
+    """
+
+    def write(mask):
+        for target, value, index, *op in writes:
+            if op:
+                dr.scatter_reduce(op[0], target, value, index, mode=dr.ReduceMode.Local)
+            else:
+                dr.scatter(target, value, index)
+        return ()
+
+    dr.if_stmt((mask,), mask, write, lambda mask: (), label=label)

@@ -12,7 +12,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import concat
+from .backend import concat, scatter_group
 from .layout import LEAF_BIT
 from .work_tree import CostModel, WorkTree, area, children_of, leaf_cost
 
@@ -66,13 +66,16 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         int_rank = dr.prefix_sum(m.UInt32(final_int))
         leaf_rank = k - int_rank
         ref = dr.select(final_int, next_ + int_rank, LEAF_BIT | (leaves_ + leaf_rank))
-        dr.scatter(node_child, ref, 2 * base_ + k)
+        writes = [(node_child, ref, 2 * base_ + k)]
         # Child k of frontier node k//2 goes to floats 12*(base + k//2) + 6*(k&1) = 12*base + 6k.
         for c in range(3):
-            dr.scatter(node_bounds, dr.gather(m.Float, tree.lo[c], kids), 12 * base_ + 6 * k + c)
-            dr.scatter(
-                node_bounds, dr.gather(m.Float, tree.hi[c], kids), 12 * base_ + 6 * k + 3 + c
+            writes.append(
+                (node_bounds, dr.gather(m.Float, tree.lo[c], kids), 12 * base_ + 6 * k + c)
             )
+            writes.append(
+                (node_bounds, dr.gather(m.Float, tree.hi[c], kids), 12 * base_ + 6 * k + 3 + c)
+            )
+        scatter_group(writes, k < tree.opaque(2 * f), label="trbvh_collapse_level")
         dr.eval(node_child, node_bounds)
         keep = dr.compress(final_int)
         n_int = len(keep)  # one read-back per level: the compress sizes say it all

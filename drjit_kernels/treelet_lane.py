@@ -21,7 +21,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import module_of
+from .backend import module_of, scatter_group
 from .treelet import partitions
 from .work_tree import area, leaf_cost
 
@@ -225,17 +225,11 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
 def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any, tally: Any) -> None:
-    def write(mask):
-        for target, value, idx in zip(targets, values, index, strict=True):
-            dr.scatter(arrays[target], value, idx)
-        # 'Local' = one atomic per packet (the default mode added a memset and a copy)
-        dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, mode=dr.ReduceMode.Local)
-        return ()
-
-    # One symbolic region, so all writes are one kernel: evaluated scatters into one
-    # array flush that array's pending writes first (one kernel per write into child,
-    # lo, hi...), and a dr.count per level was two more launches.
-    dr.if_stmt((mask,), mask, write, lambda mask: (), label="trbvh_treelet_scatter")
+    # One kernel for the ~60 writes and the count of rewritten treelets (a dr.count per
+    # level was two more launches): 4,326 -> 2,909 launches per conference build.
+    writes = [(arrays[t], v, i) for t, v, i in zip(targets, values, index, strict=True)]
+    writes.append((tally, 1, 0, dr.ReduceOp.Add))
+    scatter_group(writes, mask, label="trbvh_treelet_scatter")
     dr.eval(arrays, tally)
 
 
