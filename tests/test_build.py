@@ -213,3 +213,31 @@ def test_split_auto_decision_on_shared_scenes(scene: str, expect: str) -> None:
     tris = load_triangles(shared_scenes_dir() / scene / "mesh.ply")
     r = _check(tris.positions, tris.indices, split="auto")
     assert r["split"] == expect and "auto" in r["split_reason"]
+
+
+def test_scatter_group_is_one_kernel_with_the_same_result() -> None:
+    """Six scatters into one array (and a counted reduction) as one kernel, with the
+    result of scattering them one by one; masked lanes write nothing."""
+    from drjit.llvm import Float, UInt32
+    from trbvh.drjit_kernels.backend import scatter_group
+
+    w = 1000
+    i = dr.arange(UInt32, w)
+    mask = (i % 3) != 0
+    want, got, tally = dr.zeros(Float, 6 * w), dr.zeros(Float, 6 * w), dr.zeros(UInt32, 1)
+    dr.eval(i, mask, want, got, tally)
+    for k in range(6):
+        dr.scatter(want, Float(i) * 10 + k, 6 * i + k, mask)
+    dr.eval(want)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        writes = [(got, Float(i) * 10 + k, 6 * i + k) for k in range(6)]
+        scatter_group(writes + [(tally, 1, 0, dr.ReduceOp.Add)], mask)
+        dr.eval(got, tally)
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert np.array_equal(want.numpy(), got.numpy())
+    assert int(tally[0]) == int(dr.count(mask)[0])
+    assert len(kernels) == 1
