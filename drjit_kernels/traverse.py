@@ -65,7 +65,8 @@ STACK_SIZE = 128
 # persistent: "0" / "1" / "auto" (see ``use_persistent``); any_order: child order of
 # any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
-# "select" (gather all six planes, then select).
+# "select" (gather all six planes, then select); leaves: leaves per while-while round,
+# "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -74,6 +75,7 @@ OPTS = {
     "persistent": "auto",
     "any_order": "leaves",
     "planes": "octant",
+    "leaves": "1",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -604,6 +606,7 @@ class _WideData:
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
         self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
+        self.leaves = 2 if OPTS["leaves"] == "2" else 1  # per while-while round
 
 
 def _wide_types(wb, o) -> _Types:
@@ -619,7 +622,7 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     its next node in the same step."""
     from .wide import EMPTY
 
-    cur, sp, stack, tc, te, t, nn, nb = st
+    cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
     inner = in_node & ((cur & LEAF_BIT) == 0)
     if wd.nq is not None:
@@ -660,23 +663,38 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
     cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
     leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
-    first = cur & ((1 << wd.count_shift) - 1)
-    tc = dr.select(leaf, first, tc)
-    te = dr.select(leaf, first + ((cur >> wd.count_shift) & 0xF) + 1, te)
+    load = leaf
+    if pend:  # two leaves per round: a lane that already holds one postpones this one
+        load = leaf & (tc >= te)
+        pend = [dr.select(leaf & ~load, cur, pend[0])]
+    tc, te = _leaf_range(wd, cur, load, tc, te)
     popped, sp = _pop(T, stack, sp, leaf, wd.stack_size)
-    st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb]
+    st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
+
+
+def _leaf_range(wd: _WideData, leaf, mask, tc, te):
+    """(first, end) of leaf reference ``leaf`` where ``mask``, else (tc, te)."""
+    first = leaf & ((1 << wd.count_shift) - 1)
+    end = first + ((leaf >> wd.count_shift) & 0xF) + 1
+    return dr.select(mask, first, tc), dr.select(mask, end, te)
 
 
 def _tri_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool):
     """One triangle test of every lane with a pending reference; ``st`` = [tc, te, t,
     ref, u, v, nt], updated in place."""
-    tc, te, t, ref, u, v, nt = st
+    tc, te, t, ref, u, v, nt, *pend = st
     tri_on = tc < te
     hit, th, uh, vh = _wide_triangle(T, wd.tri, ray, tc, t, tri_on)
     if counters:
         nt = dr.select(tri_on, nt + 1, nt)
-    st[:] = [dr.select(tri_on, tc + 1, tc), te, dr.select(hit, th, t), dr.select(hit, tc, ref),
-             dr.select(hit, uh, u), dr.select(hit, vh, v), nt]  # fmt: skip
+    t, ref = dr.select(hit, th, t), dr.select(hit, tc, ref)
+    u, v = dr.select(hit, uh, u), dr.select(hit, vh, v)
+    tc = dr.select(tri_on, tc + 1, tc)
+    if pend:  # the first leaf is done: the postponed one is next
+        refill = (tc >= te) & (pend[0] != NONE)
+        tc, te = _leaf_range(wd, pend[0], refill, tc, te)
+        pend = [dr.select(refill, NONE, pend[0])]
+    st[:] = [tc, te, t, ref, u, v, nt, *pend]
 
 
 def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
@@ -685,30 +703,36 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
     done), then triangles until every lane has finished its leaf; each inner trip
     executes only its own phase's code."""
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+    # Two leaves per round (``wd.leaves``): lanes holding one leaf go on to the next, so
+    # a packet's triangle phase starts with fewer idle lanes; ``pend`` holds the second
+    # (NONE again when the round ends).
+    pend = [cur | NONE] if wd.leaves == 2 else []
 
-    def ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
-        return _unhit((tc >= te) & (cur != NONE), ref, any_hit)
+    def ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni, *pend):
+        room = (tc >= te) | (pend[0] == NONE) if pend else tc >= te
+        return _unhit(room & (cur != NONE), ref, any_hit)
 
-    def nbody(cur, sp, stack, tc, te, t, ref, nn, nb, ni):
-        s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni))
-        cur, sp, stack, tc, te, t, nn, nb = s
-        return cur, sp, stack, tc, te, t, ref, nn, nb, ni + 1 if counters else ni
+    def nbody(cur, sp, stack, tc, te, t, ref, nn, nb, ni, *pend):
+        s = [cur, sp, stack, tc, te, t, nn, nb, *pend]
+        on = ncond(cur, sp, stack, tc, te, t, ref, nn, nb, ni, *pend)
+        _node_step(T, wd, ray, s, counters, on)
+        cur, sp, stack, tc, te, t, nn, nb, *pend = s
+        return cur, sp, stack, tc, te, t, ref, nn, nb, ni + 1 if counters else ni, *pend
 
-    cur, sp, stack, tc, te, t, ref, nn, nb, ni = dr.while_loop(
-        (cur, sp, stack, tc, te, t, ref, nn, nb, ni), ncond, nbody, label="trbvh_nodes"
+    cur, sp, stack, tc, te, t, ref, nn, nb, ni, *pend = dr.while_loop(
+        (cur, sp, stack, tc, te, t, ref, nn, nb, ni, *pend), ncond, nbody, label="trbvh_nodes"
     )
 
-    def tcond(tc, te, t, ref, u, v, nt, ni):
+    def tcond(tc, te, t, ref, u, v, nt, ni, *pend):
         return _unhit(tc < te, ref, any_hit)
 
-    def tbody(tc, te, t, ref, u, v, nt, ni):
-        s = [tc, te, t, ref, u, v, nt]
+    def tbody(tc, te, t, ref, u, v, nt, ni, *pend):
+        s = [tc, te, t, ref, u, v, nt, *pend]
         _tri_step(T, wd, ray, s, counters)
-        return (*s, ni + 1 if counters else ni)
+        return (*s[:7], ni + 1 if counters else ni, *s[7:])
 
-    tc, te, t, ref, u, v, nt, ni = dr.while_loop(
-        (tc, te, t, ref, u, v, nt, ni), tcond, tbody, label="trbvh_tris"
+    tc, te, t, ref, u, v, nt, ni, *pend = dr.while_loop(
+        (tc, te, t, ref, u, v, nt, ni, *pend), tcond, tbody, label="trbvh_tris"
     )
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 

@@ -255,3 +255,33 @@ def test_plane_gathers_agree(w):
     for a, b in zip(out["select"], out["octant"], strict=True):
         assert np.array_equal(a, b)
     assert np.isfinite(out["octant"][0]).sum() > 100
+
+
+@pytest.mark.parametrize("w", [4, 8])
+def test_two_leaves_per_round_agree(w):
+    """The postponed-leaf lever (``leaves=2``: a lane holding one leaf traverses on to a
+    second before the triangle phase) finds the same closest hits and occlusion."""
+    rng = np.random.default_rng(40 + w)
+    pos, idx = soup(rng, 900)
+    wb = wide.collapse(median_split_bvh(pos, idx, max_leaf=4), w)
+    rays, active = _persistent_case(rng, 3000)
+    old = dict(traverse.OPTS)
+    out = {}
+    try:
+        traverse.OPTS["persistent"] = "0"
+        for leaves in ("1", "2"):
+            traverse.OPTS["leaves"] = leaves
+            hit = trace(wb, rays, counters=True)
+            out[leaves] = (hit.t.numpy(), _prims(hit), occluded(wb, rays), hit.tris.numpy())
+        traverse.OPTS["persistent"] = "1"  # and through the persistent lanes
+        persistent = _query(wb, rays, active, False)
+        traverse.OPTS["leaves"] = "1"
+        want = _query(wb, rays, active, False)
+    finally:
+        traverse.OPTS.update(old)
+    for a, b in zip(out["1"][:3], out["2"][:3], strict=True):
+        assert np.array_equal(a, b)
+    # a postponed leaf is picked before the first one's hits can cull it: more tests
+    assert out["2"][3].sum() > out["1"][3].sum()
+    for a, b in zip(persistent, want, strict=True):
+        assert np.array_equal(a, b)
