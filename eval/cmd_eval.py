@@ -539,6 +539,7 @@ def evaluate_scene(spec: SceneSpec, out: Path, s: Settings, bar: Any) -> dict:
         need_heat = b != "mitsuba" and not cache.has(heat_rel)
         if rec is not None and not need_bvh and not (need_heat and "skipped" not in rec):
             entry["builders"][b] = rec
+            entry["cached_builders"] = entry.get("cached_builders", 0) + 1
             bar.update(1)
             continue
         try:

@@ -126,6 +126,16 @@ def corpus_checks(results: dict) -> dict[str, Any]:
         out["split_vs_embree_high_primary_avg_pct"] = 100 * (
             np.mean([a for a, _ in ev]) / np.mean([c for _, c in ev]) - 1
         )
+    # The paper's headline (">90% of SBVH ray tracing performance, averaged over 20
+    # scenes"), with work as the machine-independent proxy for performance: per scene
+    # embree-high's (SBVH-like) nodes + triangles per ray over ours, averaged.
+    for ray in ("primary", "diffuse"):
+        path = "traversal", ray, "nodes_plus_tris", "mean"
+        for b in ("trbvh", "trbvh+split"):
+            r = [(val(e, "embree-high", *path), val(e, b, *path)) for e in scenes]
+            r = [h / o for h, o in r if h is not None and o]
+            if r:
+                out[f"{b}_perf_vs_embree_high_{ray}_pct"] = 100 * float(np.mean(r))
     ratios = []
     for e in scenes:
         tte = e.get("time_to_error", {})
@@ -146,6 +156,15 @@ def _f(x: Any, spec: str = ".3g") -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "—"
     return format(x, spec)
+
+
+def _cached(scenes: list) -> str:
+    """Say how much of a run was read from the cache: its wall time is not the work's."""
+    hit = sum(e.get("cached_builders", 0) for e in scenes)
+    total = sum(len(e.get("builders", {})) for e in scenes)
+    return (
+        f" ({hit} of {total} builder results read from the cache of an earlier run)" if hit else ""
+    )
 
 
 def _builders(results: dict) -> list[str]:
@@ -176,7 +195,8 @@ def summary_md(results: dict) -> str:
         f"Command: `{results.get('command') or 'trbvh eval'}`; settings: res "
         f"{st['res'][0]}x{st['res'][1]}, spp 1..{st['spp_max']}, reference {st['ref_spp']} spp "
         f"(Mitsuba `path`), {st['rays']} rays per traversal set; wall time "
-        f"{_f(results.get('wall_s'), '.1f')} s on {results['machine']['cpus']} CPUs.",
+        f"{_f(results.get('wall_s'), '.1f')} s on {results['machine']['cpus']} CPUs"
+        f"{_cached(scenes)}.",
         "",
     ]
 

@@ -107,6 +107,8 @@ def test_eval_cache_skips_work(tiny_run: Path, monkeypatch: pytest.MonkeyPatch) 
     assert main(["eval", *TINY, "--out", str(tiny_run)]) == 0
     after = json.loads((tiny_run / "results.json").read_text())
     assert after["scenes"][0]["builders"] == before["scenes"][0]["builders"]
+    # the summary says its wall time is that of a cached re-run
+    assert "builder results read from the cache" in (tiny_run / "summary.md").read_text()
 
 
 def test_compare_baseline_detects_drift(
@@ -142,3 +144,26 @@ def test_compare_baseline_detects_drift(
 
 def test_eval_rejects_unknown_builder(tmp_path: Path) -> None:
     assert main(["eval", "--out", str(tmp_path), "--builders", "nope"]) == 2
+
+
+def test_corpus_checks_perf_vs_sbvh_like() -> None:
+    """Performance relative to embree-high (the paper's "% of SBVH"), with work as the
+    proxy: the per-scene mean of embree-high's nodes+tris per ray over ours."""
+    from trbvh.eval.report import corpus_checks
+
+    def scene(ours: float, sbvh: float) -> dict:
+        def work(x: float) -> dict:
+            return {"traversal": {"primary": {"nodes_plus_tris": {"mean": x}}}}
+
+        return {
+            "name": "s",
+            "triangles": 1,
+            "builders": {"trbvh": work(ours), "embree-high": work(sbvh)},
+        }
+
+    no_sbvh = scene(5.0, 1.0)
+    del no_sbvh["builders"]["embree-high"]  # skipped builders leave the average
+    out = corpus_checks({"scenes": [scene(20.0, 18.0), scene(10.0, 11.0), no_sbvh]})
+    assert out["trbvh_perf_vs_embree_high_primary_pct"] == pytest.approx(100 * (0.9 + 1.1) / 2)
+    assert "trbvh+split_perf_vs_embree_high_primary_pct" not in out  # not measured
+    assert "trbvh_perf_vs_embree_high_diffuse_pct" not in out
