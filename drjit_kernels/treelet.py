@@ -38,7 +38,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import module_named
+from .backend import module_named, scatter_group
 from .work_tree import CostModel, WorkTree, area, leaf_cost
 
 GROUP = 32  # lanes per treelet: one warp
@@ -348,12 +348,13 @@ def reassemble(
         writes += [("lo", lo, node), ("hi", hi, node), ("count", count, node), ("cost", cost, node)]
     values = [w[1] for w in writes]
     dr.eval(values, rewrite)
+    flat = []
     for name, value, idx in writes:
         if name in ("lo", "hi"):
-            for k in range(3):
-                dr.scatter(getattr(tree, name)[k], value[k], idx, rewrite)
+            flat += [(getattr(tree, name)[k], value[k], idx) for k in range(3)]
         else:
-            dr.scatter(getattr(tree, name), value, idx, rewrite)
+            flat.append((getattr(tree, name), value, idx))
+    scatter_group(flat, rewrite, label="trbvh_treelet_reassemble")
     tree.evaluate()
     return rewrite
 
