@@ -172,8 +172,8 @@ def _gather_leaves(tree: WorkTree, roots: Any, leaves: list, n: int) -> TreeletL
     t = len(roots)
     g = dr.arange(m.UInt32, t)
     ids = dr.full(m.UInt32, 0, t * MAX_LEAVES)
-    for j, x in enumerate(leaves):
-        dr.scatter(ids, x, g * MAX_LEAVES + j)
+    writes = [(ids, x, g * MAX_LEAVES + j) for j, x in enumerate(leaves)]
+    scatter_group(writes, g < dr.opaque(m.UInt32, t), label="trbvh_treelet_leaf_ids")
     dr.eval(ids)
     valid = (dr.arange(m.UInt32, t * MAX_LEAVES) % MAX_LEAVES) < n
     lo = [dr.gather(m.Float, a, ids, valid) for a in tree.lo]
