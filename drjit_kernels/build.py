@@ -23,7 +23,13 @@ from .fit import fit, recost_nodes
 from .layout import Bvh
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
-from .split import AUTO_THRESHOLD, MAX_SPLITS_PER_TRIANGLE, presplit, split_statistic
+from .split import (
+    AUTO_THRESHOLD,
+    MAX_SPLITS_PER_TRIANGLE,
+    presplit,
+    split_statistic,
+    weighted_excess,
+)
 from .treelet import MAX_LEAVES, restructure
 from .treelet_lane import restructure_lane
 from .work_tree import CostModel, WorkTree, area, depth_levels
@@ -321,11 +327,15 @@ def _refs(
     return ref_tri, first, count, verts
 
 
-def _split_refs(pos: Any, idx: Any, lo: list, hi: list, bounds: tuple, cfg: BuildConfig) -> tuple:
-    """The pre-split references (boxes, triangle ids) and the split stats."""
+def _split_refs(
+    pos: Any, idx: Any, lo: list, hi: list, bounds: tuple, cfg: BuildConfig, excess: Any
+) -> tuple:
+    """The pre-split references (boxes, triangle ids) and the split stats; ``excess``:
+    the triangles' ``split.weighted_excess``, computed once for the statistic too."""
     res = presplit(
-        pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta, max_splits=cfg.split_max
-    )
+        pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta,
+        max_splits=cfg.split_max, excess=excess,
+    )  # fmt: skip
     return (res.lo, res.hi, res.tri), res
 
 
@@ -385,7 +395,9 @@ def _finish(
     return bvh
 
 
-def _choose_by_sah(m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, report: dict):
+def _choose_by_sah(
+    m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, report: dict, excess: Any
+):
     """``split='auto'`` past the statistic: grow the tree without and with splitting
     through the first treelet round, keep the pre-split one only where its SAH is then
     lower by more than ``AUTO_MIN_SAH_GAIN``, and finish only the kept one.
@@ -404,7 +416,7 @@ def _choose_by_sah(m: Any, pos: Any, idx: Any, lo: list, hi: list, ctx: tuple, r
     refs_off = (lo, hi, tri)
     rep_off = {"decisions": []}
     grown_off = _grow(m, refs_off, ctx, rep_off, last=1)
-    refs_on, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
+    refs_on, res = _split_refs(pos, idx, lo, hi, bounds, cfg, excess)
     timer.lap("split")
     rep_on = {"decisions": []}
     grown_on = _grow(m, refs_on, ctx, rep_on, last=1)
@@ -441,7 +453,8 @@ def _split_and_build(
         report.update(split="off", split_reason="split='off'")
         timer.lap("split")
         return _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, report, False)
-    stat = split_statistic(pos, idx, lo, hi, bounds[0], bounds[1])
+    excess = weighted_excess(pos, idx, lo, hi, bounds[0], bounds[1])
+    stat = split_statistic(pos, idx, lo, hi, bounds[0], bounds[1], excess=excess)
     report["split_statistic"] = stat
     if cfg.split == "auto" and stat < AUTO_THRESHOLD:
         report.update(
@@ -453,8 +466,8 @@ def _split_and_build(
         timer.lap("split")
         return _tree_bvh(m, pos, idx, (lo, hi, tri), ctx, report, False)
     if cfg.split == "auto":
-        return _choose_by_sah(m, pos, idx, lo, hi, ctx, report)
-    refs, res = _split_refs(pos, idx, lo, hi, bounds, cfg)
+        return _choose_by_sah(m, pos, idx, lo, hi, ctx, report, excess)
+    refs, res = _split_refs(pos, idx, lo, hi, bounds, cfg, excess)
     report.update(split="on", split_reason="split='on'", split_added=res.added)
     report["split_stats"] = res.stats
     timer.lap("split")

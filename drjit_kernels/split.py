@@ -195,6 +195,30 @@ def _vertices(m: Any, pos: Any, idx: Any, tri: Any) -> list:
     return out
 
 
+@dataclass
+class Excess:
+    """Per triangle, float64: ``excess`` = X^i (A_aabb - A_ideal) (0 where not
+    splittable), ``a_aabb``, ``ok`` = splittable (the box crosses a grid plane, the
+    triangle has area); ``x`` = the X it was computed with. Computed once per build and
+    shared by ``split_statistic`` and ``presplit`` (``weighted_excess``)."""
+
+    excess: Any
+    a_aabb: Any
+    ok: Any
+    x: float
+
+
+def weighted_excess(
+    pos: Any, idx: Any, lo: list, hi: list, grid_lo: Any, grid_hi: Any, x: float = 2.0
+) -> Excess:
+    """``Excess`` of triangles ``pos``/``idx`` with boxes ``lo``/``hi`` in the Morton grid
+    of ``grid_lo``/``grid_hi``, evaluated."""
+    m = module_of(lo[0])
+    out = Excess(*_weighted_excess(m, pos, idx, lo, hi, _grid(grid_lo, grid_hi), x), x)
+    dr.eval(out.excess, out.a_aabb, out.ok)
+    return out
+
+
 def _weighted_excess(m: Any, pos: Any, idx: Any, lo: list, hi: list, grid: _Grid, x: float):
     """Per triangle: (X^i (A_aabb - A_ideal), A_aabb, splittable) in float64.
 
@@ -221,7 +245,15 @@ def _weighted_excess(m: Any, pos: Any, idx: Any, lo: list, hi: list, grid: _Grid
     return excess, a_aabb, ok
 
 
-def split_statistic(pos: Any, idx: Any, lo: list, hi: list, grid_lo: Any, grid_hi: Any) -> float:
+def split_statistic(
+    pos: Any,
+    idx: Any,
+    lo: list,
+    hi: list,
+    grid_lo: Any,
+    grid_hi: Any,
+    excess: Excess | None = None,
+) -> float:
     """Cheap per-scene statistic for ``split='auto'``.
 
     ``S = sum_t 2^i_t (A_aabb,t - A_ideal,t) / sum_t A_aabb,t``: the share of the total
@@ -234,11 +266,10 @@ def split_statistic(pos: Any, idx: Any, lo: list, hi: list, grid_lo: Any, grid_h
     triangles spanning it (floors, walls, a stadium around a teapot) gives ``S`` of order
     0.1. One pass over the triangles, no tree needed.
     """
-    m = module_of(lo[0])
-    grid = _grid(grid_lo, grid_hi)
-    excess, a_aabb, _ = _weighted_excess(m, pos, idx, lo, hi, grid, 2.0)
-    total = float(dr.sum(a_aabb)[0])
-    return float(dr.sum(excess)[0]) / total if total > 0 else 0.0
+    if excess is None or excess.x != 2.0:
+        excess = weighted_excess(pos, idx, lo, hi, grid_lo, grid_hi, 2.0)
+    total = float(dr.sum(excess.a_aabb)[0])
+    return float(dr.sum(excess.excess)[0]) / total if total > 0 else 0.0
 
 
 def _splits(
@@ -393,9 +424,11 @@ def presplit(
     y: float = 1.0 / 3.0,
     bisection_rounds: int = 6,
     max_splits: int = MAX_SPLITS_PER_TRIANGLE,
+    excess: Excess | None = None,
 ) -> SplitResult:
     """Split triangles within a budget of ``beta * F`` extra references (module doc),
-    at most ``max_splits`` per triangle.
+    at most ``max_splits`` per triangle; ``excess``: the triangles' ``weighted_excess``
+    if already computed (with this ``x``).
 
     ``pos``: flat Float (3V); ``idx``: flat UInt32 (3F); ``lo``/``hi``: 3 Float arrays,
     the triangle boxes; ``grid_lo``/``grid_hi``: the Morton grid box (scene bounds).
@@ -407,8 +440,9 @@ def presplit(
     if nf == 0:
         return SplitResult(list(lo), list(hi), m.UInt32(), 0, {"s_max": 0, "references": 0})
 
-    excess, _, ok = _weighted_excess(m, pos, idx, lo, hi, grid, x)
-    p = dr.select(ok, dr.power(excess, y), 0.0)
+    if excess is None or excess.x != x:
+        excess = weighted_excess(pos, idx, lo, hi, grid_lo, grid_hi, x)
+    p = dr.select(excess.ok, dr.power(excess.excess, y), 0.0)
     s, d, s_sum, rounds_run = _splits(m, p, s_max, bisection_rounds, max_splits)
     dr.eval(s)
 

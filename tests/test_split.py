@@ -398,3 +398,21 @@ def test_split_max_caps_pieces_per_triangle() -> None:
     assert rep["split_added"] == r1.added
     with pytest.raises(ValueError, match="split_max"):
         BuildConfig(split_max=0).check()
+
+
+def test_shared_excess_gives_the_same_split() -> None:
+    """The build computes ``weighted_excess`` once for the statistic and the split: same
+    statistic, same pieces as computing it inside each; one made with another X is
+    recomputed, not reused."""
+    from trbvh.drjit_kernels.split import weighted_excess
+
+    rng = np.random.default_rng(12)
+    tris = rng.random((600, 3, 3)).astype(np.float32)
+    args = _inputs(tris)
+    ex = weighted_excess(*args)
+    assert split_statistic(*args, excess=ex) == split_statistic(*args)
+    for shared in (ex, weighted_excess(*args, x=3.0)):
+        a, b = presplit(*args), presplit(*args, excess=shared)
+        assert a.added == b.added > 0
+        for x, y in zip([*a.lo, *a.hi, a.tri], [*b.lo, *b.hi, b.tri], strict=True):
+            assert np.array_equal(np.asarray(x), np.asarray(y))
