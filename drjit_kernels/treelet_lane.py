@@ -10,9 +10,12 @@ gigabytes of scratch. Here each lane forms its treelet, runs the same DP with th
   is numerically below S), so no barrier is needed;
 * the recurrence, the partitions (same bit trick, ``treelet.partitions``) and the
   tie-breaking (first minimum) are those of the warp version: both give the same cost;
-* the kernel is large (~7000 operations for n = 7) and is launched once per tree level,
+* the kernel is large (~9000 operations for n = 7) and is launched once per tree level,
   so tracing it in Python would dominate; it is wrapped in ``dr.freeze``, which records
-  the launch once and replays it for every level (all widths follow ``roots``).
+  the launch once and replays it for every level (all widths follow ``roots``);
+* the write-back (the optimal topology, top-down) runs only for improved treelets, in a
+  symbolic ``if``, reading the tables from a local array (costs) and packed bytes
+  (partitions); its ~60 writes then go out as one kernel (``backend.scatter_group``).
 """
 
 from __future__ import annotations
