@@ -75,7 +75,8 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
             writes.append(
                 (node_bounds, dr.gather(m.Float, tree.hi[c], kids), 12 * base_ + 6 * k + 3 + c)
             )
-        scatter_group(writes, k < tree.opaque(2 * f), label="trbvh_collapse_level")
+        # A computed always-true mask (k < 2f <= 2n), from a cached opaque (no new memset)
+        scatter_group(writes, k < tree.opaque(2 * n), label="trbvh_collapse_level")
         dr.eval(node_child, node_bounds)
         keep = dr.compress(final_int)
         n_int = len(keep)  # one read-back per level: the compress sizes say it all

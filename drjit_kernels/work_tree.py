@@ -9,7 +9,7 @@ both children of a node are one contiguous pair.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
@@ -35,6 +35,7 @@ class WorkTree:
     hi: list
     count: Any  # UInt32, 2n-1
     cost: Any  # Float, 2n-1
+    _opaque: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n_internal(self) -> int:
@@ -42,8 +43,12 @@ class WorkTree:
 
     def opaque(self, value: int) -> Any:
         """``value`` as an opaque UInt32: per-scene sizes baked into kernels as literals
-        would give every scene its own kernels, compiled again (seconds for the big ones)."""
-        return dr.opaque(self.m.UInt32, value)
+        would give every scene its own kernels, compiled again (seconds for the big ones).
+        Kept per value: each new opaque is a memset launch, and the same few values (the
+        internal node count above all) are asked for at every level of every round."""
+        if value not in self._opaque:
+            self._opaque[value] = dr.opaque(self.m.UInt32, value)
+        return self._opaque[value]
 
     def evaluate(self) -> None:
         dr.eval(self.child, *self.lo, *self.hi, self.count, self.cost)
