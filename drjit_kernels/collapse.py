@@ -12,7 +12,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import concat, scatter_group
+from .backend import scatter_group
 from .layout import LEAF_BIT
 from .work_tree import CostModel, WorkTree, area, children_of, leaf_cost
 
@@ -53,9 +53,11 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         )
     node_bounds = dr.zeros(m.Float, 12 * ni)
     node_child = dr.zeros(m.UInt32, 2 * ni)
+    # The tree node behind each child slot: for the leaf slots, the collapsed subtree to
+    # descend afterwards (its leaf id is in node_child), gathered once after the loop.
+    slot_node = dr.zeros(m.UInt32, 2 * ni)
     frontier, base, leaves, depth = m.UInt32([0]), 0, 0, 0
     ni_ = tree.opaque(ni)
-    owners = []  # (collapsed subtree roots, their leaf ids) to descend afterwards
     while len(frontier) > 0:
         f = len(frontier)
         k = dr.arange(m.UInt32, 2 * f)
@@ -66,7 +68,7 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         int_rank = dr.prefix_sum(m.UInt32(final_int))
         leaf_rank = k - int_rank
         ref = dr.select(final_int, next_ + int_rank, LEAF_BIT | (leaves_ + leaf_rank))
-        writes = [(node_child, ref, 2 * base_ + k)]
+        writes = [(node_child, ref, 2 * base_ + k), (slot_node, kids, 2 * base_ + k)]
         # Child k of frontier node k//2 goes to floats 12*(base + k//2) + 6*(k&1) = 12*base + 6k.
         for c in range(3):
             writes.append(
@@ -77,25 +79,24 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
             )
         # A computed always-true mask (k < 2f <= 2n), from a cached opaque (no new memset)
         scatter_group(writes, k < tree.opaque(2 * n), label="trbvh_collapse_level")
-        dr.eval(node_child, node_bounds)
+        dr.eval(node_child, node_bounds, slot_node)
         keep = dr.compress(final_int)
         n_int = len(keep)  # one read-back per level: the compress sizes say it all
-        leaf_idx = dr.compress(~final_int)
-        if len(leaf_idx):
-            ids = leaves_ + dr.gather(m.UInt32, leaf_rank, leaf_idx)
-            owners.append((dr.gather(m.UInt32, kids, leaf_idx), ids))
         leaves += 2 * f - n_int
         base += f
         depth += 1
         if n_int == 0:
             break
         frontier = dr.gather(m.UInt32, kids, keep)
-    _descend(tree, owners, leaf_of_prim)
     idx_c = dr.arange(m.UInt32, 2 * base)
+    refs = dr.gather(m.UInt32, node_child, idx_c)
+    leaf_slot = dr.compress((refs & LEAF_BIT) != 0)
+    owners = dr.gather(m.UInt32, slot_node, leaf_slot)
+    _descend(tree, owners, dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1), leaf_of_prim)
     idx_b = dr.arange(m.UInt32, 12 * base)
     return dict(
         node_bounds=dr.gather(m.Float, node_bounds, idx_b),
-        node_child=dr.gather(m.UInt32, node_child, idx_c),
+        node_child=refs,
         root=0,
         leaf_of_prim=leaf_of_prim,
         num_leaves=leaves,
@@ -103,11 +104,10 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     )
 
 
-def _descend(tree: WorkTree, owners: list, leaf_of_prim: Any) -> None:
-    """Give every primitive the id of the leaf whose collapsed subtree holds it."""
+def _descend(tree: WorkTree, nodes: Any, ids: Any, leaf_of_prim: Any) -> None:
+    """Give every primitive the id of the leaf whose collapsed subtree holds it: ``nodes``
+    = the subtree roots (tree nodes), ``ids`` = their leaf ids."""
     m, ni = tree.m, tree.opaque(tree.n_internal)
-    nodes = concat([o[0] for o in owners])
-    ids = concat([o[1] for o in owners])
     while len(nodes) > 0:
         prim = nodes >= ni
         dr.scatter(leaf_of_prim, ids, nodes - ni, prim)
