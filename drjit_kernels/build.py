@@ -263,9 +263,12 @@ def optimise_rounds(
             report["rounds_run"] = rounds_run
             return True
         rewritten = dr.zeros(tree.m.UInt32, 1)
-        for level, roots in reversed(_round_plan(tree, gamma)):
-            recost_nodes(tree, level, cm, cfg.freeze)
+        for _, roots in reversed(_round_plan(tree, gamma)):
+            # Only the roots need their cost refreshed: any other node has fewer than gamma
+            # leaves, so no treelet root below it, and its subtree has not changed since
+            # the fit or its last rewrite (as an internal node of a treelet above).
             if len(roots):
+                recost_nodes(tree, roots, cm, cfg.freeze)
                 if cfg.dp_mode() == "lane":
                     model = (cm.ci, cm.ct, cm.max_leaf)
                     restructure_lane(tree, roots, cfg.treelet, model, rewritten, cfg.freeze)

@@ -241,3 +241,28 @@ def test_scatter_group_is_one_kernel_with_the_same_result() -> None:
     assert np.array_equal(want.numpy(), got.numpy())
     assert int(tally[0]) == int(dr.count(mask)[0])
     assert len(kernels) == 1
+
+
+@pytest.mark.parametrize("dp", ["lane", "warp"])
+def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
+    """The rounds refresh only the treelet roots' costs (any other node has fewer than
+    gamma leaves, so nothing below it changed): after them every node's cost still equals
+    a full bottom-up refit, up to float rounding. (A root whose cost went stale would
+    also be healed by its own DP, which rewrites it whenever the optimum is below the
+    stored cost; what this catches is a write-back or refresh that leaves a cost out.)"""
+    import drjit.llvm as m
+    from drjit.llvm import UInt32
+    from trbvh.drjit_kernels import build as B
+    from trbvh.drjit_kernels.fit import fit
+
+    pos, idx = random_soup(3000, seed=11)
+    cfg = BuildConfig(dp=dp)
+    p, i, _, nf = B._as_arrays(m, pos, idx)
+    lo, hi = B.triangle_boxes(m, p, i, nf)
+    ctx = (cfg, B._Timer(), None, nf)
+    report = {"decisions": []}
+    tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, report)
+    kept = np.asarray(tree.cost).copy()
+    fit(tree, cfg.cost_model())
+    np.testing.assert_allclose(kept, np.asarray(tree.cost), rtol=1e-5)
+    assert report["rounds_run"] == 3
