@@ -57,8 +57,9 @@ def concat(parts: list) -> Any:
 
 def scatter_group(writes: list, mask: Any, label: str = "trbvh_scatters") -> None:
     """The scatters ``writes`` where ``mask``, as one kernel (the caller evaluates the
-    targets). Each write is ``(target, value, index)`` or ``(target, value, index, op)``
-    for a ``dr.ReduceOp`` (reduced per packet first, ``ReduceMode.Local``).
+    targets). Each write is ``(target, value, index)``, optionally followed by ``op`` (a
+    ``dr.ReduceOp``, reduced per packet first with ``ReduceMode.Local``; ``None`` for a
+    plain scatter) and by a mask of its own (ANDed with ``mask``).
 
     An evaluated ``dr.scatter`` into an array that already has a pending scatter first
     flushes that one (measured: six scatters into one array = six kernels), so a level of
@@ -68,11 +69,13 @@ def scatter_group(writes: list, mask: Any, label: str = "trbvh_scatters") -> Non
     """
 
     def write(mask):
-        for target, value, index, *op in writes:
-            if op:
-                dr.scatter_reduce(op[0], target, value, index, mode=dr.ReduceMode.Local)
+        for target, value, index, *extra in writes:
+            op = extra[0] if extra else None
+            own = extra[1] if len(extra) > 1 else True
+            if op is not None:
+                dr.scatter_reduce(op, target, value, index, own, mode=dr.ReduceMode.Local)
             else:
-                dr.scatter(target, value, index)
+                dr.scatter(target, value, index, own)
         return ()
 
     dr.if_stmt((mask,), mask, write, lambda mask: (), label=label)

@@ -266,13 +266,14 @@ def optimise_rounds(
         for _, roots in reversed(_round_plan(tree, gamma)):
             # Only the roots need their cost refreshed: any other node has fewer than gamma
             # leaves, so no treelet root below it, and its subtree has not changed since
-            # the fit or its last rewrite (as an internal node of a treelet above).
+            # the fit or its last rewrite (as an internal node of a treelet above). The
+            # lane DP refreshes them in its own kernel.
             if len(roots):
-                recost_nodes(tree, roots, cm, cfg.freeze)
                 if cfg.dp_mode() == "lane":
                     model = (cm.ci, cm.ct, cm.max_leaf)
                     restructure_lane(tree, roots, cfg.treelet, model, rewritten, cfg.freeze)
                 else:
+                    recost_nodes(tree, roots, cm, cfg.freeze)
                     restructure(tree, roots, cfg.treelet, cm, rewritten)
         rounds_run += 1
         timer.lap(f"round{r + 1}")

@@ -50,8 +50,10 @@ def fit_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) ->
     tree.evaluate()
 
 
-def _recost_values(arrays: tuple, nodes: Any, model: tuple) -> Any:
-    """C(n) of internal ``nodes`` from their own box and count and their children's costs."""
+def recost_expr(arrays: tuple, nodes: Any, model: tuple) -> Any:
+    """C(n) of internal ``nodes`` from their own box and count and their children's costs
+    (unevaluated: the treelet DP computes its roots' costs with it in its own kernel).
+    ``arrays`` = (child, lo x3, hi x3, count, cost) of the tree."""
     child, lo_a, hi_a, count_a, cost_a = arrays[0], arrays[1:4], arrays[4:7], arrays[7], arrays[8]
     ci, ct, max_leaf = model
     m, f = type(nodes), type(cost_a)
@@ -60,7 +62,11 @@ def _recost_values(arrays: tuple, nodes: Any, model: tuple) -> Any:
     a = area([dr.gather(f, x, nodes) for x in lo_a], [dr.gather(f, x, nodes) for x in hi_a])
     count = dr.gather(m, count_a, nodes)
     inner = ci * a + dr.gather(f, cost_a, c0) + dr.gather(f, cost_a, c1)
-    cost = dr.minimum(inner, leaf_cost(a, count, ct, max_leaf))
+    return dr.minimum(inner, leaf_cost(a, count, ct, max_leaf))
+
+
+def _recost_values(arrays: tuple, nodes: Any, model: tuple) -> Any:
+    cost = recost_expr(arrays, nodes, model)
     dr.eval(cost)
     return cost
 

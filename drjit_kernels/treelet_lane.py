@@ -25,6 +25,7 @@ from typing import Any
 import drjit as dr
 
 from .backend import module_of, scatter_group
+from .fit import recost_expr
 from .treelet import partitions
 from .work_tree import area, leaf_cost
 
@@ -209,7 +210,12 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
     m = module_of(roots)
     leaves, internal = _form(m, arrays, roots, n, ni)
     dp = _dp(m, arrays, leaves, n, model)
-    rewrite = dp[0][(1 << n) - 1] < dr.gather(m.Float, arrays[8], roots)
+    # The root's cost, refreshed here from its children (a descendant treelet may have
+    # been rewritten at a deeper level): the refit of the roots, in the DP's kernel.
+    fresh = recost_expr(arrays, roots, model)
+    best = dp[0][(1 << n) - 1]
+    rewrite = best < fresh
+    root_cost = dr.select(rewrite, best, fresh)
     targets, index = _write_targets(n, internal)
     types = [m.UInt32 if t in (0, 7) else m.Float for t in targets]
 
@@ -224,19 +230,24 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
         return tuple(dr.zeros(t, dr.width(roots)) for t in types)
 
     values = list(dr.if_stmt((rewrite,), rewrite, rebuild, keep, label="trbvh_treelet_write"))
-    dr.eval(values, index, rewrite)
-    return targets, values, index, rewrite
+    dr.eval(values, index, rewrite, root_cost)
+    return targets, values, index, rewrite, root_cost
 
 
 # Scatters stay outside the frozen function: inside it, the recording holds references
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
-def _scatter(arrays: list, targets: list, values: list, index: list, mask: Any, tally: Any) -> None:
-    # One kernel for the ~60 writes and the count of rewritten treelets (a dr.count per
-    # level was two more launches): 4,326 -> 2,909 launches per conference build.
-    writes = [(arrays[t], v, i) for t, v, i in zip(targets, values, index, strict=True)]
-    writes.append((tally, 1, 0, dr.ReduceOp.Add))
-    scatter_group(writes, mask, label="trbvh_treelet_scatter")
+def _scatter(arrays: list, roots: Any, out: tuple, tally: Any, everyone: Any) -> None:
+    # One kernel for the ~60 writes of the rewritten treelets, every root's refreshed
+    # cost and the count of rewritten treelets (a dr.count per level was two more
+    # launches): 4,326 -> 2,909 launches per conference build.
+    targets, values, index, rewrite, root_cost = out
+    writes = [
+        (arrays[t], v, i, None, rewrite) for t, v, i in zip(targets, values, index, strict=True)
+    ]
+    writes.append((arrays[8], root_cost, roots))
+    writes.append((tally, 1, 0, dr.ReduceOp.Add, rewrite))
+    scatter_group(writes, everyone, label="trbvh_treelet_scatter")
     dr.eval(arrays, tally)
 
 
@@ -247,13 +258,13 @@ def restructure_lane(
     tree: Any, roots: Any, n: int, model: tuple, tally: Any, freeze: bool = True
 ) -> None:
     """Restructure the treelets of ``roots`` (one lane each), adding how many were
-    rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf)."""
+    rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf). The
+    roots' costs are refreshed from their children first, in the same kernel (the
+    rounds' only refit: no other node's subtree changes)."""
     arrays = [tree.child, *tree.lo, *tree.hi, tree.count, tree.cost]
     fn = _frozen if freeze else _lane_restructure
-    targets, values, index, rewrite = fn(
-        tuple(arrays), roots, n, tree.opaque(tree.n_internal), model
-    )
-    _scatter(arrays, targets, values, index, rewrite, tally)
+    out = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model)
+    _scatter(arrays, roots, out, tally, roots < tree.opaque(2 * tree.n))
 
 
 def lane_root_costs(leaves: Any, cm: Any) -> Any:
