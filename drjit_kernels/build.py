@@ -225,7 +225,7 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
 
 
 def _round_plan(tree: WorkTree, gamma: int) -> list:
-    """(level, treelet roots of that level) for one round, root level first.
+    """The treelet roots of each tree level for one round, root level first.
 
     The roots (nodes with at least ``gamma`` leaves) are picked during the top-down level
     pass, not level by level in the bottom-up loop: a node's leaf count cannot change in
@@ -236,7 +236,7 @@ def _round_plan(tree: WorkTree, gamma: int) -> list:
     plan = []
     for level in depth_levels(tree):
         big = dr.gather(m.UInt32, tree.count, level) >= gamma
-        plan.append((level, dr.gather(m.UInt32, level, dr.compress(big))))
+        plan.append(dr.gather(m.UInt32, level, dr.compress(big)))
     return plan
 
 
@@ -263,7 +263,7 @@ def optimise_rounds(
             report["rounds_run"] = rounds_run
             return True
         rewritten = dr.zeros(tree.m.UInt32, 1)
-        for _, roots in reversed(_round_plan(tree, gamma)):
+        for roots in reversed(_round_plan(tree, gamma)):
             # Only the roots need their cost refreshed: any other node has fewer than gamma
             # leaves, so no treelet root below it, and its subtree has not changed since
             # the fit or its last rewrite (as an internal node of a treelet above). The

@@ -508,11 +508,17 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
             )
             vals += [lo, hi]
         planes.append(vals)
+    return _slab_tests(ray, tmax, w, lambda p, j: planes[p][j])
+
+
+def _slab_tests(ray: _Ray, tmax, w: int, plane):
+    """(hit, tnear) of the ``w`` slots, ``plane(p, j)`` = plane ``p`` (lo xyz, hi xyz) of
+    slot ``j``; near and far planes picked per axis by the ray's direction sign."""
     hits, tns = [], []
     for j in range(w):
         tn, tf = ray.tmin, tmax
         for k in range(3):
-            lo, hi = planes[k][j], planes[k + 3][j]
+            lo, hi = plane(k, j), plane(k + 3, j)
             near, far = dr.select(ray.neg[k], hi, lo), dr.select(ray.neg[k], lo, hi)
             tn = _smax((near - ray.o[k]) * ray.inv[k], tn)  # NaN first: dropped (see _box_pair)
             tf = _smin((far - ray.o[k]) * ray.inv[k], tf)
@@ -562,17 +568,7 @@ def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
         q = T.UInt32(words[b // 8] >> (8 * (b % 8))) & 0xFF
         return org[p % 3] + T.Float(q) * scale[p % 3]  # q*scale exact: as in quantise()
 
-    hits, tns = [], []
-    for j in range(w):
-        tn, tf = ray.tmin, tmax
-        for k in range(3):
-            lo, hi = plane(k, j), plane(k + 3, j)
-            near, far = dr.select(ray.neg[k], hi, lo), dr.select(ray.neg[k], lo, hi)
-            tn = _smax((near - ray.o[k]) * ray.inv[k], tn)
-            tf = _smin((far - ray.o[k]) * ray.inv[k], tf)
-        hits.append(tn <= tf * BOX_FAR_SCALE)
-        tns.append(tn)
-    return hits, tns
+    return _slab_tests(ray, tmax, w, plane)
 
 
 def _wide_triangle(T: _Types, tri, ray: _Ray, ref, tmax, active):

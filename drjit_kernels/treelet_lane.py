@@ -180,13 +180,14 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
     ``_write_targets`` order."""
     copt, split, leaf_data = dp
     size = 1 << n
-    split_words, copt_at = _packed_bytes(module_of(roots), split, roots), _as_local(copt, roots)
+    m = module_of(roots)
+    split_words, copt_at = _packed_bytes(m, split, roots), _as_local(copt, roots)
     slot_set = [(roots & 0) + (size - 1)] + [roots & 0 for _ in range(n - 2)]
     nxt = (roots & 0) + 1
     writes = []
     for j in range(n - 1):
         s = slot_set[j]
-        p = _byte_at(module_of(roots), split_words, s)
+        p = _byte_at(m, split_words, s)
         for sub in (p, s ^ p):
             single = dr.popcnt(sub) == 1
             as_leaf = _chain(leaves, dr.tzcnt(sub), 0)

@@ -101,20 +101,22 @@ def test_quantised_boxes_are_conservative():
     assert (deq_hi[valid] >= boxes[..., 3:][valid]).all()
 
 
-def test_ray_sorting_keeps_results():
+def _opts(monkeypatch, **levers) -> None:
+    """Set ``traverse.OPTS`` switches for the rest of the test (restored after it)."""
+    for key, value in levers.items():
+        monkeypatch.setitem(traverse.OPTS, key, value)
+
+
+def test_ray_sorting_keeps_results(monkeypatch):
     rng = np.random.default_rng(6)
     pos, idx = soup(rng, 400)
     wb = wide.collapse(median_split_bvh(pos, idx), 4)
     rays = random_rays(rng, 1000)
-    old = dict(traverse.OPTS)
-    try:
-        traverse.OPTS["sort_rays"] = "0"
-        a = trace(wb, rays)
-        traverse.OPTS["sort_rays"] = "1"
-        b = trace(wb, rays)
-        occ = occluded(wb, rays)
-    finally:
-        traverse.OPTS.update(old)
+    _opts(monkeypatch, sort_rays="0")
+    a = trace(wb, rays)
+    _opts(monkeypatch, sort_rays="1")
+    b = trace(wb, rays)
+    occ = occluded(wb, rays)
     for f in ("t", "prim", "u", "v"):
         assert np.array_equal(getattr(a, f).numpy(), getattr(b, f).numpy())
     assert np.array_equal(occ, a.valid.numpy())
@@ -143,20 +145,16 @@ def _query(wb, rays, active, any_hit: bool):
 
 
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
-def test_persistent_lanes_match_plain_loop(n_rays):
+def test_persistent_lanes_match_plain_loop(n_rays, monkeypatch):
     rng = np.random.default_rng(n_rays)
     pos, idx = soup(rng, 600)
     wb = wide.collapse(median_split_bvh(pos, idx), 4)
     rays, active = _persistent_case(rng, n_rays)
-    old = dict(traverse.OPTS)
-    try:
-        traverse.OPTS["persistent"] = "0"
-        plain = [_query(wb, rays, active, a) for a in (False, True)]
-        traverse.OPTS["persistent"] = "1"
-        assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
-        pers = [_query(wb, rays, active, a) for a in (False, True)]
-    finally:
-        traverse.OPTS.update(old)
+    _opts(monkeypatch, persistent="0")
+    plain = [_query(wb, rays, active, a) for a in (False, True)]
+    _opts(monkeypatch, persistent="1")
+    assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
+    pers = [_query(wb, rays, active, a) for a in (False, True)]
     for a, b in zip(plain[0], pers[0], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
     assert np.array_equal(plain[1], pers[1])
@@ -184,7 +182,7 @@ def test_persistent_rule(monkeypatch):
 
 
 @pytest.mark.parametrize("persistent", ["0", "1"])
-def test_stack_size_is_part_of_the_kernel(persistent):
+def test_stack_size_is_part_of_the_kernel(persistent, monkeypatch):
     # Regression: Dr.Jit 1.5 hashes kernels without the size of dr.alloc_local arrays, so
     # tracing a shallow tree (16-entry stack) first made the kernel for a deep tree (32
     # entries) reuse the 16-entry one; its stack overflowed and the process segfaulted.
@@ -197,39 +195,31 @@ def test_stack_size_is_part_of_the_kernel(persistent):
     deep = wide.collapse(binary, 4)
     assert shallow.stack_bound <= 16 < deep.stack_bound
     rays = random_rays(rng, 20000)
-    old = dict(traverse.OPTS)
-    try:
-        traverse.OPTS["persistent"] = persistent
-        trace(shallow, rays)
-        got = trace(deep, rays)
-    finally:
-        traverse.OPTS.update(old)
+    _opts(monkeypatch, persistent=persistent)
+    trace(shallow, rays)
+    got = trace(deep, rays)
     want = trace(binary, rays)  # the binary traversal's stack has one fixed size
     assert np.array_equal(got.t.numpy(), want.t.numpy())
     assert np.array_equal(_prims(got), _prims(want))
 
 
-def test_any_hit_child_orders_agree():
+def test_any_hit_child_orders_agree(monkeypatch):
     rng = np.random.default_rng(21)
     pos, idx = soup(rng, 800)
     wb = wide.collapse(median_split_bvh(pos, idx), 4)
     rays, active = _persistent_case(rng, 3000)
-    old = dict(traverse.OPTS)
-    try:
-        out = {}
-        for order in ("near", "leaves"):
-            traverse.OPTS["any_order"] = order
-            out[order] = _query(wb, rays, active, True)
-        traverse.OPTS["persistent"] = "0"
-        closest = _query(wb, rays, active, False)
-    finally:
-        traverse.OPTS.update(old)
+    out = {}
+    for order in ("near", "leaves"):
+        _opts(monkeypatch, any_order=order)
+        out[order] = _query(wb, rays, active, True)
+    _opts(monkeypatch, persistent="0")
+    closest = _query(wb, rays, active, False)
     assert np.array_equal(out["near"], out["leaves"])
     assert np.array_equal(out["leaves"], closest[4])  # any hit <=> a closest hit exists
 
 
 @pytest.mark.parametrize("w", [2, 4, 8])
-def test_plane_gathers_agree(w):
+def test_plane_gathers_agree(w, monkeypatch):
     """Near/far planes gathered by direction sign (``planes=octant``) give the same hits
     as gathering all six and selecting, also for axis-aligned rays whose origin lies on
     a slab plane (the 0 * inf = NaN case)."""
@@ -242,43 +232,33 @@ def test_plane_gathers_agree(w):
     rays[::2, 3:6] = 0.0
     rays[::2, 3 + axis[::2]] = rng.choice([-1.0, 1.0], len(rays[::2]))
     rays[::2, 0:3] = np.round(rays[::2, 0:3] * 8) / 8  # origins on the grid planes
-    old = dict(traverse.OPTS)
     out = {}
-    try:
-        traverse.OPTS["persistent"] = "0"
-        for planes in ("select", "octant"):
-            traverse.OPTS["planes"] = planes
-            hit = trace(wb, rays, counters=True)
-            out[planes] = (hit.t.numpy(), _prims(hit), hit.nodes.numpy(), occluded(wb, rays))
-    finally:
-        traverse.OPTS.update(old)
+    for planes in ("select", "octant"):
+        _opts(monkeypatch, persistent="0", planes=planes)
+        hit = trace(wb, rays, counters=True)
+        out[planes] = (hit.t.numpy(), _prims(hit), hit.nodes.numpy(), occluded(wb, rays))
     for a, b in zip(out["select"], out["octant"], strict=True):
         assert np.array_equal(a, b)
     assert np.isfinite(out["octant"][0]).sum() > 100
 
 
 @pytest.mark.parametrize("w", [4, 8])
-def test_two_leaves_per_round_agree(w):
+def test_two_leaves_per_round_agree(w, monkeypatch):
     """The postponed-leaf lever (``leaves=2``: a lane holding one leaf traverses on to a
     second before the triangle phase) finds the same closest hits and occlusion."""
     rng = np.random.default_rng(40 + w)
     pos, idx = soup(rng, 900)
     wb = wide.collapse(median_split_bvh(pos, idx, max_leaf=4), w)
     rays, active = _persistent_case(rng, 3000)
-    old = dict(traverse.OPTS)
     out = {}
-    try:
-        traverse.OPTS["persistent"] = "0"
-        for leaves in ("1", "2"):
-            traverse.OPTS["leaves"] = leaves
-            hit = trace(wb, rays, counters=True)
-            out[leaves] = (hit.t.numpy(), _prims(hit), occluded(wb, rays), hit.tris.numpy())
-        traverse.OPTS["persistent"] = "1"  # and through the persistent lanes
-        persistent = _query(wb, rays, active, False)
-        traverse.OPTS["leaves"] = "1"
-        want = _query(wb, rays, active, False)
-    finally:
-        traverse.OPTS.update(old)
+    for leaves in ("1", "2"):
+        _opts(monkeypatch, persistent="0", leaves=leaves)
+        hit = trace(wb, rays, counters=True)
+        out[leaves] = (hit.t.numpy(), _prims(hit), occluded(wb, rays), hit.tris.numpy())
+    _opts(monkeypatch, persistent="1")  # and through the persistent lanes (leaves=2 still)
+    persistent = _query(wb, rays, active, False)
+    _opts(monkeypatch, leaves="1")
+    want = _query(wb, rays, active, False)
     for a, b in zip(out["1"][:3], out["2"][:3], strict=True):
         assert np.array_equal(a, b)
     # a postponed leaf is picked before the first one's hits can cull it: more tests
