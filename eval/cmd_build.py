@@ -55,6 +55,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("path", help=".ply, .obj or Mitsuba .xml scene")
     add_build_options(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument(
+        "--kernels",
+        action="store_true",
+        help="also count the build's Dr.Jit launches by kind (a warm-up build first, so "
+        "compilation and freeze recording are not counted)",
+    )
     p.set_defaults(func=run)
 
 
@@ -83,6 +89,37 @@ def run(args: argparse.Namespace) -> int:
     from trbvh.plugin.triangles import load_triangles
 
     tris = load_triangles(args.path)
-    bvh = build(tris.positions, tris.indices, config_from(args))
-    print(json.dumps(bvh.report, indent=1) if args.json else format_report(bvh.report))
+    cfg = config_from(args)
+    if args.kernels:
+        bvh, launches = _counted_build(tris, cfg)
+        bvh.report["launches"] = launches
+    else:
+        bvh = build(tris.positions, tris.indices, cfg)
+    text = json.dumps(bvh.report, indent=1) if args.json else format_report(bvh.report)
+    if args.kernels and not args.json:
+        kinds = ", ".join(f"{k} {n}" for k, n in launches.items() if k != "total")
+        text += f"\nkernel launches {launches['total']:,}: {kinds}"
+    print(text)
     return 0
+
+
+def _counted_build(tris, cfg: BuildConfig) -> tuple:
+    """A build with ``dr.JitFlag.KernelHistory`` on, after a warm-up build: (bvh, launch
+    counts by kernel type, with ``total``)."""
+    from collections import Counter
+
+    import drjit as dr
+    from trbvh.drjit_kernels.build import build
+
+    build(tris.positions, tris.indices, cfg)
+    dr.sync_thread()
+    old = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()  # drop what came before
+        bvh = build(tris.positions, tris.indices, cfg)
+        dr.sync_thread()
+        kinds = Counter(str(k["type"]).rsplit(".", 1)[-1] for k in dr.kernel_history())
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, old)
+    return bvh, {"total": sum(kinds.values()), **dict(kinds.most_common())}

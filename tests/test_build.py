@@ -266,3 +266,21 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     fit(tree, cfg.cost_model())
     np.testing.assert_allclose(kept, np.asarray(tree.cost), rtol=1e-5)
     assert report["rounds_run"] == 3
+
+
+def test_build_cli_counts_kernel_launches(tmp_path, capsys) -> None:
+    """``trbvh build --kernels``: the launches of one warm build by kind, in the report."""
+    import json
+
+    from test_cli_errors import write_ply
+    from trbvh.eval.cli import main
+
+    pos, idx = random_soup(2000, seed=3)
+    ply = write_ply(tmp_path / "soup.ply", pos.tolist(), idx.tolist())
+    assert main(["build", str(ply), "--kernels", "--json"]) == 0
+    launches = json.loads(capsys.readouterr().out)["launches"]
+    assert launches["JIT"] > 0 and launches["Compress"] > 0
+    assert launches["total"] == sum(n for k, n in launches.items() if k != "total")
+    assert not dr.flag(dr.JitFlag.KernelHistory)  # switched off again
+    assert main(["build", str(ply), "--kernels"]) == 0
+    assert "kernel launches" in capsys.readouterr().out
