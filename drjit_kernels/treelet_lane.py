@@ -13,9 +13,11 @@ gigabytes of scratch. Here each lane forms its treelet, runs the same DP with th
 * the kernel is large (~9000 operations for n = 7) and is launched once per tree level,
   so tracing it in Python would dominate; it is wrapped in ``dr.freeze``, which records
   the launch once and replays it for every level (all widths follow ``roots``);
-* the write-back (the optimal topology, top-down) runs only for improved treelets, in a
-  symbolic ``if``, reading the tables from a local array (costs) and packed bytes
-  (partitions); its ~60 writes then go out as one kernel (``backend.scatter_group``).
+* the DP keeps only the minimum cost of each subset, not the partition reaching it; the
+  write-back (the optimal topology, top-down) runs only for improved treelets, in a
+  symbolic ``if``: it reads the costs from a local array, finds the best partition of
+  each subset it visits again, and its ~60 writes go out as one kernel
+  (``backend.scatter_group``).
 """
 
 from __future__ import annotations
@@ -65,20 +67,22 @@ def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, lis
     return leaves, internal
 
 
-def _dp(m: Any, arrays: tuple, leaves: list, n: int, model: tuple) -> tuple[list, list, list]:
-    """c_opt and the best partition of every subset, in registers."""
+def _dp(m: Any, arrays: tuple, leaves: list, n: int, model: tuple) -> tuple[list, list]:
+    """c_opt of every subset, in registers. Only the minimum over the partitions is kept
+    here (add + min per partition): tracking the arg-min too (a compare and a select per
+    partition, and 120 more live registers to the write-back) made the DP kernel
+    measurably slower; the write-back finds the partitions of the <= n - 1 subsets it
+    visits again (``_best_partition``), with the same sums and tie-breaking."""
     lo_a, hi_a, count_a, cost_a = arrays[1:4], arrays[4:7], arrays[7], arrays[8]
     ci, ct, max_leaf = model
     size = 1 << n
-    lo, hi, count = [None] * size, [None] * size, [None] * size
-    copt, split = [None] * size, [None] * size
+    lo, hi, count, copt = [None] * size, [None] * size, [None] * size, [None] * size
     for j, x in enumerate(leaves):
         s = 1 << j
         lo[s] = [dr.gather(m.Float, a, x) for a in lo_a]
         hi[s] = [dr.gather(m.Float, a, x) for a in hi_a]
         count[s] = dr.gather(m.UInt32, count_a, x)
         copt[s] = dr.gather(m.Float, cost_a, x)
-    zero = leaves[0] & 0
     for s in range(1, size):
         if s & (s - 1) == 0:
             continue
@@ -86,52 +90,45 @@ def _dp(m: Any, arrays: tuple, leaves: list, n: int, model: tuple) -> tuple[list
         lo[s] = [dr.minimum(lo[rest][k], lo[low][k]) for k in range(3)]
         hi[s] = [dr.maximum(hi[rest][k], hi[low][k]) for k in range(3)]
         count[s] = count[rest] + count[low]
-        best, arg = None, None
+        best = None
         for p in partitions(s):
             c = copt[p] + copt[s ^ p]
-            if best is None:
-                best, arg = c, zero + p
-            else:
-                better = c < best
-                best, arg = dr.select(better, c, best), dr.select(better, p, arg)
+            best = c if best is None else dr.minimum(best, c)
         a = area(lo[s], hi[s])
         copt[s] = dr.minimum(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
-        split[s] = arg
-    return copt, split, [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
+    return copt, [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
+
+
+def _best_partition(m: Any, copt_at: Any, s: Any) -> Any:
+    """The first partition P of subset ``s`` (per lane) with the lowest
+    c_opt(P) + c_opt(S \\ P), in ``treelet.partitions`` order: the one the DP's minimum
+    came from (the same float sums; the first minimum, as the warp mapping picks)."""
+    d = (s - 1) & s
+    p = (0 - d) & s
+
+    def body(p: Any, best: Any, arg: Any) -> tuple:
+        c = copt_at[p] + copt_at[s ^ p]
+        better = c < best
+        return (p - d) & s, dr.select(better, c, best), dr.select(better, p, arg)
+
+    best = dr.full(m.Float, dr.inf, dr.width(s))
+    _, _, arg = dr.while_loop(
+        (p, best, p), lambda p, *_: p != 0, body, label="trbvh_treelet_partition"
+    )
+    return arg
 
 
 def _as_local(values: list, like: Any) -> Any:
     """``values`` (one register per subset, ``None`` where unused) as a per-lane local
     array, so the write-back reads entry ``s`` with one indexed load. A select chain over
     all 2^n subsets per read (12 reads for n = 7) kept every table entry live to the end
-    of the kernel and cost 2.2x the DP itself (conference, measured). The costs go here;
-    the partitions are bytes and go into ``_packed_bytes``, which measured 13% faster
-    than a local array for them."""
+    of the kernel and cost 2.2x the DP itself (conference, measured)."""
     t = type(next(v for v in values if v is not None))
     out = dr.alloc_local(t, len(values), dr.zeros(t, dr.width(like)))
     for s, v in enumerate(values):
         if v is not None:
             out[s] = v
     return out
-
-
-def _packed_bytes(m: Any, values: list, like: Any) -> list:
-    """Byte-sized per-subset values (``None`` = 0) packed 8 per UInt64 register: the
-    partitions of a treelet of n <= ``MAX_LEAVES`` = 8 leaves are below 2^8."""
-    words = []
-    for w in range(0, len(values), 8):
-        word = dr.zeros(m.UInt64, dr.width(like))
-        for j, v in enumerate(values[w : w + 8]):
-            if v is not None:
-                word |= m.UInt64(v) << (8 * j)
-        words.append(word)
-    return words
-
-
-def _byte_at(m: Any, words: list, s: Any) -> Any:
-    """Entry ``s`` (per lane) of ``_packed_bytes``: a 16-way chain instead of 128-way."""
-    word = _chain(words, s >> 3, 0)
-    return m.UInt32(word >> m.UInt64((s & 7) << 3)) & 0xFF
 
 
 def _chain(values: list, s: Any, first: int) -> Any:
@@ -178,16 +175,16 @@ def _write_targets(n: int, internal: list) -> tuple[list, list]:
 def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> list:
     """The optimal topology, top-down from the root subset: the value of each write, in
     ``_write_targets`` order."""
-    copt, split, leaf_data = dp
+    copt, leaf_data = dp
     size = 1 << n
     m = module_of(roots)
-    split_words, copt_at = _packed_bytes(m, split, roots), _as_local(copt, roots)
+    copt_at = _as_local(copt, roots)
     slot_set = [(roots & 0) + (size - 1)] + [roots & 0 for _ in range(n - 2)]
     nxt = (roots & 0) + 1
     writes = []
     for j in range(n - 1):
         s = slot_set[j]
-        p = _byte_at(m, split_words, s)
+        p = _best_partition(m, copt_at, s)
         for sub in (p, s ^ p):
             single = dr.popcnt(sub) == 1
             as_leaf = _chain(leaves, dr.tzcnt(sub), 0)
@@ -275,5 +272,5 @@ def lane_root_costs(leaves: Any, cm: Any) -> Any:
     g = dr.arange(m.UInt32, leaves.groups)
     arrays = (None, *leaves.lo, *leaves.hi, leaves.count, leaves.cost)
     ids = [g * 8 + j for j in range(n)]
-    copt, _, _ = _dp(m, arrays, ids, n, (cm.ci, cm.ct, cm.max_leaf))
+    copt, _ = _dp(m, arrays, ids, n, (cm.ci, cm.ct, cm.max_leaf))
     return copt[(1 << n) - 1]
