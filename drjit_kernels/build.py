@@ -100,14 +100,14 @@ class BuildConfig:
             raise ValueError(f"split_max must be >= 1, got {self.split_max}")
         if self.dp not in ("auto", "warp", "lane"):
             raise ValueError(f"dp must be 'auto', 'warp' or 'lane', got {self.dp!r}")
+        if not 1 <= self.morton_bits <= 20:
+            raise ValueError(f"morton_bits must be in 1..20, got {self.morton_bits}")
 
     def dp_mode(self) -> str:
         """'auto': 32-lane groups on CUDA (real warps), one lane per treelet on LLVM."""
         if self.dp != "auto":
             return self.dp
         return "warp" if self.backend == "cuda" else "lane"
-        if not 1 <= self.morton_bits <= 20:
-            raise ValueError(f"morton_bits must be in 1..20, got {self.morton_bits}")
 
 
 @dataclass
@@ -304,26 +304,57 @@ def root_sah(tree: WorkTree) -> float:
     return c / a if a > 0 else c
 
 
-def _refs(
-    m: Any, pos: Any, idx: Any, tri_of: Any, leaf_of: Any, num_leaves: int, dedup: bool
-) -> tuple:
-    """References in leaf order. ``tri_of``: triangle of each sorted tree leaf;
-    ``leaf_of``: its final leaf. With pre-splitting, pieces of one triangle that ended
-    in one leaf are merged (the triangle is tested once)."""
+def _leaf_rank(m: Any, key: Any, start: Any, count: Any, first_only: Any = None) -> tuple:
+    """Per slot ``j`` of a leaf's slot range [start, start + count): how many slots of
+    the range hold a smaller ``key`` (only those in ``first_only`` if given), and whether
+    an earlier slot holds the same key. A leaf has at most ``max_leaf`` (<= 64) slots."""
+    j = dr.arange(m.UInt32, dr.width(key))
+    t = dr.zeros(m.UInt32, dr.width(key))
+    rank = dr.zeros(m.UInt32, dr.width(key))
+    dup = dr.full(m.Bool, False, dr.width(key))
+
+    def body(t: Any, rank: Any, dup: Any) -> tuple:
+        i = start + t
+        ki = dr.gather(m.UInt32, key, i)
+        smaller = ki < key
+        if first_only is not None:
+            smaller &= dr.gather(m.Bool, first_only, i)
+        return t + 1, rank + m.UInt32(smaller), dup | ((ki == key) & (i < j))
+
+    t, rank, dup = dr.while_loop((t, rank, dup), lambda t, *_: t < count, body)
+    return rank, dup
+
+
+def _refs(m: Any, pos: Any, idx: Any, tri_of: Any, out: dict, dedup: bool) -> tuple:
+    """References in leaf order from ``collapse``'s leaf slots (``out``). ``tri_of``:
+    triangle of each sorted tree leaf. Inside a leaf: sorted-primitive (Morton) order;
+    with pre-splitting (``dedup``), pieces of one triangle that ended in one leaf are
+    merged (the triangle is tested once) and a leaf lists its triangles by id. The same
+    order as a stable sort by (leaf, key), without the sort: ranks inside the <= max_leaf
+    slots of each leaf (a 64-bit argsort was 13% of a pre-split conference build)."""
+    n, num_leaves = dr.width(tri_of), dr.width(out["leaf_count"])
+    grouped = dr.zeros(m.UInt32, n)  # the sorted primitive in each slot
+    dr.scatter(grouped, dr.arange(m.UInt32, n), out["slot_of_prim"])
+    leaf = dr.gather(m.UInt32, out["leaf_of_prim"], grouped)
+    start = dr.gather(m.UInt32, out["leaf_first"], leaf)
+    count = dr.gather(m.UInt32, out["leaf_count"], leaf)
+    tri = dr.gather(m.UInt32, tri_of, grouped)
     if dedup:
-        key = (m.UInt64(leaf_of) << 32) | m.UInt64(tri_of)
-        order = m.UInt32(dr.argsort(key))
-        key = dr.gather(m.UInt64, key, order)
-        j = dr.arange(m.UInt32, len(key))
-        prev = dr.gather(m.UInt64, key, dr.maximum(j, 1) - 1)
-        order = dr.gather(m.UInt32, order, dr.compress((j == 0) | (key != prev)))
+        _, dup = _leaf_rank(m, tri, start, count)
+        keep = ~dup
+        dr.eval(keep)
+        rank, _ = _leaf_rank(m, tri, start, count, keep)
+        count = dr.zeros(m.UInt32, num_leaves)
+        dr.scatter_reduce(dr.ReduceOp.Add, count, 1, leaf, keep)
+        first = dr.prefix_sum(count)
     else:
-        order = m.UInt32(dr.argsort(leaf_of))
-    ref_tri = dr.gather(m.UInt32, tri_of, order)
-    count = dr.zeros(m.UInt32, num_leaves)
-    dr.scatter_reduce(dr.ReduceOp.Add, count, 1, dr.gather(m.UInt32, leaf_of, order))
-    first = dr.prefix_sum(count)
-    j = dr.arange(m.UInt32, 9 * len(ref_tri))
+        rank, _ = _leaf_rank(m, grouped, start, count)
+        keep = True
+        count, first = out["leaf_count"], out["leaf_first"]
+    total = int(dr.sum(count)[0]) if num_leaves else 0
+    ref_tri = dr.zeros(m.UInt32, total)
+    dr.scatter(ref_tri, tri, dr.gather(m.UInt32, first, leaf) + rank, keep)
+    j = dr.arange(m.UInt32, 9 * total)
     tri = dr.gather(m.UInt32, ref_tri, j // 9)
     vert = dr.gather(m.UInt32, idx, 3 * tri + (j % 9) // 3)
     verts = dr.gather(m.Float, pos, 3 * vert + j % 3)
@@ -378,9 +409,7 @@ def _finish(
     report["sah"] = root_sah(tree)
     out = collapse(tree, cfg.cost_model())
     tri_of = dr.gather(m.UInt32, ref_of, perm)
-    ref_tri, first, count, verts = _refs(
-        m, pos, idx, tri_of, out["leaf_of_prim"], out["num_leaves"], split
-    )
+    ref_tri, first, count, verts = _refs(m, pos, idx, tri_of, out, split)
     timer.lap("collapse")
     bvh = Bvh(
         node_bounds=out["node_bounds"],

@@ -2,8 +2,10 @@
 
 A subtree becomes one leaf where C(n) chose the leaf option (Ct*A*N <= Ci*A + C(l) +
 C(r), N <= max_leaf) and no ancestor did. Nodes are numbered breadth first in one
-top-down pass; the references of each leaf are made contiguous by a stable sort of
-primitives by their leaf id, so a leaf keeps Morton order inside.
+top-down pass. The references of each leaf get contiguous slots without a sort: leaf
+``j`` owns ``count(j)`` slots from the prefix sum of the counts, and the descent through
+its collapsed subtree hands the right child the slots after the left child's
+(``slot_of_prim``); ``build._refs`` then orders each leaf's few slots.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
             node_child=m.UInt32(),
             root=LEAF_BIT,
             leaf_of_prim=leaf_of_prim,
+            slot_of_prim=dr.arange(m.UInt32, n),
+            leaf_first=m.UInt32([0]),
+            leaf_count=m.UInt32([n]),
             num_leaves=1,
             depth=0,
         )
@@ -91,31 +96,48 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     idx_c = dr.arange(m.UInt32, 2 * base)
     refs = dr.gather(m.UInt32, node_child, idx_c)
     leaf_slot = dr.compress((refs & LEAF_BIT) != 0)
+    # Leaf ids follow slot order (both are breadth first), so owners[j] is leaf j's.
     owners = dr.gather(m.UInt32, slot_node, leaf_slot)
-    _descend(tree, owners, dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1), leaf_of_prim)
+    leaf_count = dr.gather(m.UInt32, tree.count, owners)
+    leaf_first = dr.prefix_sum(leaf_count)
+    slot_of_prim = dr.zeros(m.UInt32, n)
+    ids = dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1)
+    _descend(tree, owners, ids, leaf_first, leaf_of_prim, slot_of_prim)
     idx_b = dr.arange(m.UInt32, 12 * base)
     return dict(
         node_bounds=dr.gather(m.Float, node_bounds, idx_b),
         node_child=refs,
         root=0,
         leaf_of_prim=leaf_of_prim,
+        slot_of_prim=slot_of_prim,
+        leaf_first=leaf_first,
+        leaf_count=leaf_count,
         num_leaves=leaves,
         depth=depth,
     )
 
 
-def _descend(tree: WorkTree, nodes: Any, ids: Any, leaf_of_prim: Any) -> None:
-    """Give every primitive the id of the leaf whose collapsed subtree holds it: ``nodes``
-    = the subtree roots (tree nodes), ``ids`` = their leaf ids."""
+def _descend(
+    tree: WorkTree, nodes: Any, ids: Any, first: Any, leaf_of_prim: Any, slot_of_prim: Any
+) -> None:
+    """Give every primitive the id of the leaf whose collapsed subtree holds it and a slot
+    of that leaf's range: ``nodes`` = the subtree roots (tree nodes), ``ids`` = their leaf
+    ids, ``first`` = each leaf's first slot. A left child's primitives take the first
+    ``count(left)`` slots of its parent's, the right child's the rest."""
     m, ni = tree.m, tree.opaque(tree.n_internal)
+    off = dr.gather(m.UInt32, first, ids)
     while len(nodes) > 0:
         prim = nodes >= ni
         dr.scatter(leaf_of_prim, ids, nodes - ni, prim)
-        dr.eval(leaf_of_prim)
+        dr.scatter(slot_of_prim, off, nodes - ni, prim)
+        dr.eval(leaf_of_prim, slot_of_prim)
         inner = dr.compress(~prim)
         if len(inner) == 0:
             break
-        nodes, ids = dr.gather(m.UInt32, nodes, inner), dr.gather(m.UInt32, ids, inner)
+        nodes, ids, off = (dr.gather(m.UInt32, a, inner) for a in (nodes, ids, off))
         k = dr.arange(m.UInt32, 2 * len(nodes))
+        left = dr.gather(m.UInt32, tree.child, 2 * dr.gather(m.UInt32, nodes, k // 2))
+        skip = dr.select((k & 1) == 1, dr.gather(m.UInt32, tree.count, left), 0)
         nodes, ids = children_of(tree, nodes), dr.gather(m.UInt32, ids, k // 2)
-        dr.eval(nodes, ids)
+        off = dr.gather(m.UInt32, off, k // 2) + skip
+        dr.eval(nodes, ids, off)

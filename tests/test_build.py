@@ -155,10 +155,22 @@ def test_bad_input_is_named(pos, idx, match) -> None:
         build(pos, idx)
 
 
-def test_bad_config() -> None:
+@pytest.mark.parametrize(
+    "cfg, match",
+    [
+        (BuildConfig(treelet=9), "treelet"),
+        (BuildConfig(max_leaf=0), "max_leaf"),
+        (BuildConfig(split="maybe"), "split"),
+        (BuildConfig(dp="thread"), "dp"),
+        # This check sat after a return and never ran (61-bit codes were accepted).
+        (BuildConfig(morton_bits=21), "morton_bits"),
+        (BuildConfig(morton_bits=0), "morton_bits"),
+    ],
+)
+def test_bad_config(cfg: BuildConfig, match: str) -> None:
     pos, idx = random_soup(10)
-    with pytest.raises(ValueError, match="treelet"):
-        build(pos, idx, BuildConfig(treelet=9))
+    with pytest.raises(ValueError, match=match):
+        build(pos, idx, cfg)
 
 
 def test_soup_input() -> None:
@@ -284,3 +296,45 @@ def test_build_cli_counts_kernel_launches(tmp_path, capsys) -> None:
     assert not dr.flag(dr.JitFlag.KernelHistory)  # switched off again
     assert main(["build", str(ply), "--kernels"]) == 0
     assert "kernel launches" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("dedup", [False, True])
+def test_leaf_refs_match_a_stable_sort(dedup: bool) -> None:
+    """``_refs`` orders each leaf's slots by rank instead of sorting all references: the
+    result must be that of a stable sort by (leaf, Morton position) or, with pre-split
+    pieces, by (leaf, triangle) with repeated triangles of one leaf merged."""
+    import drjit.llvm as m
+    from trbvh.drjit_kernels.build import _refs
+
+    rng = np.random.default_rng(11)
+    counts = rng.integers(1, 9, 300).astype(np.uint32)  # max_leaf = 8
+    n = int(counts.sum())
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.uint32)
+    leaf_of = rng.permutation(np.repeat(np.arange(300, dtype=np.uint32), counts))
+    slot_of = np.zeros(n, np.uint32)  # any order of a leaf's primitives in its slots
+    for leaf in range(300):
+        prims = np.flatnonzero(leaf_of == leaf)
+        slot_of[prims] = first[leaf] + rng.permutation(counts[leaf])
+    tri_of = rng.integers(0, 40 if dedup else 10**6, n).astype(np.uint32)
+    nf = int(tri_of.max()) + 1
+    pos = rng.random(9 * nf).astype(np.float32)
+    idx = np.arange(3 * nf, dtype=np.uint32)
+    out = {
+        "slot_of_prim": m.UInt32(slot_of), "leaf_of_prim": m.UInt32(leaf_of),
+        "leaf_first": m.UInt32(first), "leaf_count": m.UInt32(counts),
+    }  # fmt: skip
+    ref_tri, got_first, got_count, verts = _refs(
+        m, m.Float(pos), m.UInt32(idx), m.UInt32(tri_of), out, dedup
+    )
+    want, want_count = [], []
+    for leaf in range(300):
+        prims = np.flatnonzero(leaf_of == leaf)  # ascending = Morton order
+        tris = sorted(set(tri_of[prims].tolist())) if dedup else tri_of[prims].tolist()
+        want += tris
+        want_count.append(len(tris))
+    np.testing.assert_array_equal(np.asarray(ref_tri), want)
+    np.testing.assert_array_equal(np.asarray(got_count), want_count)
+    np.testing.assert_array_equal(np.asarray(got_first), np.cumsum([0] + want_count[:-1]))
+    np.testing.assert_array_equal(
+        np.asarray(verts).reshape(-1, 9), pos.reshape(-1, 9)[np.asarray(want)]
+    )
