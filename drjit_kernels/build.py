@@ -369,7 +369,7 @@ def _split_refs(
     the triangles' ``split.weighted_excess``, computed once for the statistic too."""
     res = presplit(
         pos, idx, lo, hi, bounds[0], bounds[1], beta=cfg.split_beta,
-        max_splits=cfg.split_max, excess=excess,
+        max_splits=cfg.split_max, excess=excess, freeze=cfg.freeze,
     )  # fmt: skip
     return (res.lo, res.hi, res.tri), res
 

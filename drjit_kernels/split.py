@@ -103,6 +103,27 @@ class _Grid:
     ext: tuple
     levels: tuple  # planes levels 1..levels[k] on axis k; 0 = no planes
 
+    def consts(self, m: Any) -> tuple:
+        """Per axis, the kernel constants of ``_axis_plane`` as opaque JIT values (None
+        for an axis without planes): kernel inputs rather than literals, so one set of
+        kernels (and one ``dr.freeze`` recording) serves every scene."""
+        out = []
+        for g0, ext, levels in zip(self.lo, self.ext, self.levels, strict=True):
+            if levels == 0:
+                out.append(None)
+                continue
+            out.append(
+                (
+                    dr.opaque(m.Int32, 1 << levels),
+                    dr.opaque(m.Float64, ext / (1 << levels)),
+                    dr.opaque(m.Float64, (1 << levels) / ext),
+                    dr.opaque(m.Float64, g0),
+                    dr.opaque(m.Float64, float((1 << levels) - 1)),
+                    dr.opaque(m.UInt32, levels),
+                )
+            )
+        return tuple(out)
+
 
 def _grid(grid_lo: Any, grid_hi: Any) -> _Grid:
     lo, ext, levels = [], [], []
@@ -121,7 +142,7 @@ def _grid(grid_lo: Any, grid_hi: Any) -> _Grid:
     return _Grid(tuple(lo), tuple(ext), tuple(levels))
 
 
-def _axis_plane(m: Any, lo: Any, hi: Any, g0: float, ext: float, levels: int) -> tuple:
+def _axis_plane(m: Any, lo: Any, hi: Any, consts: tuple) -> tuple:
     """Most important grid plane of one axis strictly inside (lo, hi).
 
     Plane ``g`` (integer, 1 <= g < 2^levels) sits at float32(g0 + g * ext / 2^levels).
@@ -130,14 +151,10 @@ def _axis_plane(m: Any, lo: Any, hi: Any, g0: float, ext: float, levels: int) ->
     ``c`` with the bits below the highest differing bit of ``a`` and ``c`` cleared, and
     its level is ``levels - that bit`` (the highest differing bit of the quantised min
     and max, as the radix tree splits them).
-    Returns (valid Bool, level UInt32, position Float).
+    ``consts``: the axis's entry of ``_Grid.consts``. Returns (valid Bool, level UInt32,
+    position Float).
     """
-    # Grid constants are opaque, not literals: one set of kernels for every scene.
-    n = dr.opaque(m.Int32, 1 << levels)
-    step = dr.opaque(m.Float64, ext / (1 << levels))
-    inv = dr.opaque(m.Float64, (1 << levels) / ext)
-    g0 = dr.opaque(m.Float64, g0)
-    top = dr.opaque(m.Float64, float((1 << levels) - 1))
+    n, step, inv, g0, top, levels = consts
 
     def plane(g: Any) -> Any:
         return m.Float(g0 + m.Float64(g) * step)
@@ -160,24 +177,26 @@ def _axis_plane(m: Any, lo: Any, hi: Any, g0: float, ext: float, levels: int) ->
     g = (m.UInt32(c) >> bit) << bit
     pos = plane(g)
     ok &= (lo < pos) & (pos < hi)
-    return ok, dr.opaque(m.UInt32, levels) - bit, pos
+    return ok, levels - bit, pos
 
 
-def _best_plane(m: Any, lo: list, hi: list, grid: _Grid) -> tuple:
-    """Most important crossed plane over the three axes: (valid, axis, level, pos).
+def _best_plane(m: Any, lo: list, hi: list, grid: _Grid | tuple) -> tuple:
+    """Most important crossed plane over the three axes: (valid, axis, level, pos);
+    ``grid``: a ``_Grid`` or its ``consts``.
 
     Ties between axes go to x, then y, then z: the Morton code interleaves x above y
     above z, so at equal level the radix tree meets the x plane first.
     """
+    consts = grid.consts(m) if isinstance(grid, _Grid) else grid
     n = dr.width(lo[0])
     valid = dr.full(m.Bool, False, n)
     axis = dr.zeros(m.UInt32, n)
     level = dr.full(m.UInt32, 0xFFFFFFFF, n)
     pos = dr.zeros(m.Float, n)
     for k in range(3):
-        if grid.levels[k] == 0:
+        if consts[k] is None:
             continue
-        ok, lv, p = _axis_plane(m, lo[k], hi[k], grid.lo[k], grid.ext[k], grid.levels[k])
+        ok, lv, p = _axis_plane(m, lo[k], hi[k], consts[k])
         better = ok & (lv < level)
         valid |= better
         axis = dr.select(better, k, axis)
@@ -412,6 +431,48 @@ def _longest(lo: list, hi: list) -> Any:
     return dr.maximum(dr.maximum(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2])
 
 
+def _split_step(
+    wlo: list, whi: list, wn: Any, wtri: Any, pos: Any, idx: Any, consts: tuple
+) -> tuple:
+    """One split of every pending piece (boxes ``wlo``/``whi``, ``wn`` splits left, of
+    triangle ``wtri`` of ``pos``/``idx``) at its most important crossed plane: per piece
+    ``ok`` (both halves non-empty), the clipped boxes of the low and high half and the
+    splits left to each (the ``wn - 1`` remaining shared by the halves' longest extents, paper). A
+    piece whose box crosses no plane, or touches it only by round-off, is not ``ok``."""
+    m = module_of(wn)
+    valid, axis, _, cpos = _best_plane(m, wlo, whi, consts)
+    v = _vertices(m, pos, idx, wtri)
+    halves = []
+    for high in (False, True):
+        on = [axis == k for k in range(3)]
+        blo = [dr.select(on[k], cpos, wlo[k]) if high else wlo[k] for k in range(3)]
+        bhi = [whi[k] if high else dr.select(on[k], cpos, whi[k]) for k in range(3)]
+        clo, chi = clip_box(m, v, blo, bhi)
+        nonempty = (clo[0] <= chi[0]) & (clo[1] <= chi[1]) & (clo[2] <= chi[2])
+        halves.append((clo, chi, nonempty, _longest(clo, chi)))
+    (lo_l, hi_l, ne_l, e_l), (lo_h, hi_h, ne_h, e_h) = halves
+    ok = valid & ne_l & ne_h
+    rest = wn - 1
+    share = dr.select(e_l + e_h > 0, e_l / (e_l + e_h), 0.5)
+    n_l = m.UInt32(dr.clip(dr.floor(m.Float(rest) * share + 0.5), 0.0, m.Float(rest)))
+    n_l = dr.minimum(n_l, rest)
+    out = (ok, lo_l, hi_l, lo_h, hi_h, n_l, rest - n_l)
+    dr.eval(out)
+    return out
+
+
+def _interleave(low: Any, high: Any) -> Any:
+    """``[low[0], high[0], low[1], high[1], ...]``."""
+    c = dr.arange(module_of(low).UInt32, 2 * dr.width(low))
+    t = type(low)
+    return dr.select((c & 1) == 1, dr.gather(t, high, c >> 1), dr.gather(t, low, c >> 1))
+
+
+# Frozen: the clipping kernel is ~3,000 operations, and tracing it again in Python at
+# every work-list iteration took about a third of the split stage (conference).
+_split_step_frozen = dr.freeze(_split_step, warn_after=1000)
+
+
 def presplit(
     pos: Any,
     idx: Any,
@@ -425,10 +486,12 @@ def presplit(
     bisection_rounds: int = 6,
     max_splits: int = MAX_SPLITS_PER_TRIANGLE,
     excess: Excess | None = None,
+    freeze: bool = True,
 ) -> SplitResult:
     """Split triangles within a budget of ``beta * F`` extra references (module doc),
     at most ``max_splits`` per triangle; ``excess``: the triangles' ``weighted_excess``
-    if already computed (with this ``x``).
+    if already computed (with this ``x``); ``freeze``: replay the split step with
+    ``dr.freeze``.
 
     ``pos``: flat Float (3V); ``idx``: flat UInt32 (3F); ``lo``/``hi``: 3 Float arrays,
     the triangle boxes; ``grid_lo``/``grid_hi``: the Morton grid box (scene bounds).
@@ -468,44 +531,12 @@ def presplit(
     wtri = dr.gather(m.UInt32, tri_all, ids)
     wn = dr.gather(m.UInt32, s, ids)
     iterations = dropped = 0
+    consts = grid.consts(m)
     while dr.width(wtri) > 0:
         iterations += 1
         npar = dr.width(wtri)
-        valid, axis, _, cpos = _best_plane(m, wlo, whi, grid)
-        dr.eval(valid, axis, cpos)
-
-        # Children: lane 2i is the low half of parent i, lane 2i+1 the high half.
-        c = dr.arange(m.UInt32, 2 * npar)
-        par = c >> 1
-        high = (c & 1) == 1
-        cax = dr.gather(m.UInt32, axis, par)
-        cp = dr.gather(m.Float, cpos, par)
-        blo, bhi = [], []
-        for k in range(3):
-            plo = dr.gather(m.Float, wlo[k], par)
-            phi = dr.gather(m.Float, whi[k], par)
-            on = cax == k
-            blo.append(dr.select(on & high, cp, plo))
-            bhi.append(dr.select(on & ~high, cp, phi))
-        ctri = dr.gather(m.UInt32, wtri, par)
-        clo, chi = clip_box(m, _vertices(m, pos, idx, ctri), blo, bhi)
-        nonempty = (clo[0] <= chi[0]) & (clo[1] <= chi[1]) & (clo[2] <= chi[2])
-        ext = _longest(clo, chi)
-        dr.eval(*clo, *chi, nonempty, ext)
-
-        # Per parent: both halves must be non-empty (a box touching the plane only by
-        # round-off is kept whole); the n - 1 remaining splits go to the halves in
-        # proportion to their longest extents (paper).
-        i = dr.arange(m.UInt32, npar)
-        ok = valid & dr.gather(m.Bool, nonempty, 2 * i) & dr.gather(m.Bool, nonempty, 2 * i + 1)
-        e_l = dr.gather(m.Float, ext, 2 * i)
-        e_r = dr.gather(m.Float, ext, 2 * i + 1)
-        rest = wn - 1
-        share = dr.select(e_l + e_r > 0, e_l / (e_l + e_r), 0.5)
-        n_l = m.UInt32(dr.clip(dr.floor(m.Float(rest) * share + 0.5), 0.0, m.Float(rest)))
-        n_l = dr.minimum(n_l, rest)
-        n_r = rest - n_l
-        dr.eval(ok, n_l, n_r)
+        step = _split_step_frozen if freeze else _split_step
+        ok, lo_l, hi_l, lo_h, hi_h, n_l, n_r = step(wlo, whi, wn, wtri, pos, idx, consts)
 
         stuck = dr.compress(~ok)
         dropped += (
@@ -513,8 +544,14 @@ def presplit(
         )
         emit(stuck, wlo, whi, wtri)
 
+        # Children interleaved: lane 2i the low half of piece i, lane 2i+1 the high half.
+        par = dr.arange(m.UInt32, 2 * npar) >> 1
+        clo = [_interleave(lo_l[k], lo_h[k]) for k in range(3)]
+        chi = [_interleave(hi_l[k], hi_h[k]) for k in range(3)]
+        ctri = dr.gather(m.UInt32, wtri, par)
+        cn = _interleave(n_l, n_r)
         cok = dr.gather(m.Bool, ok, par)
-        cn = dr.select(high, dr.gather(m.UInt32, n_r, par), dr.gather(m.UInt32, n_l, par))
+        dr.eval(*clo, *chi, ctri, cn, cok)
         emit(dr.compress(cok & (cn == 0)), clo, chi, ctri)
         nxt = dr.compress(cok & (cn > 0))
         wlo = [dr.gather(m.Float, clo[k], nxt) for k in range(3)]

@@ -271,6 +271,22 @@ def test_deterministic() -> None:
     assert a.stats == b.stats
 
 
+def test_frozen_split_step_follows_the_grid_of_each_scene() -> None:
+    """The split step is replayed with ``dr.freeze``: a recording made on one scene must
+    not carry that scene's grid planes into the next (the grid is a kernel input)."""
+    first = _soup(800, seed=8)
+    second = _soup(800, seed=9) * np.float32(37.0) + np.float32(-1.0e3)  # other grid
+    third = second.copy()
+    third[:, :, 2] = 0.0  # a flat axis: no planes on z
+    for tris in (first, second, third):
+        frozen, *_ = _run(tris, freeze=True)
+        traced, *_ = _run(tris, freeze=False)
+        assert frozen.added > 0
+        for x, y in zip(_refs(frozen), _refs(traced), strict=True):
+            assert np.array_equal(x, y)
+        assert frozen.stats == traced.stats
+
+
 @pytest.mark.parametrize("case", ["flat", "tiny", "huge", "offset", "degenerate"])
 def test_stiff_inputs(case: str) -> None:
     tris = _soup(600, seed=7).astype(np.float64)
