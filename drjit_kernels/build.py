@@ -225,19 +225,16 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
 
 
 def _round_plan(tree: WorkTree, gamma: int) -> list:
-    """The treelet roots of each tree level for one round, root level first.
+    """The treelet roots (nodes with at least ``gamma`` leaves) of each tree level for
+    one round, root level first.
 
-    The roots (nodes with at least ``gamma`` leaves) are picked during the top-down level
-    pass, not level by level in the bottom-up loop: a node's leaf count cannot change in
-    a round before its own level is processed (restructuring only rewires its
-    descendants), and ``dr.compress`` waits for all queued kernels, so picking the roots
-    in the bottom-up loop stalled it once per level."""
-    m = tree.m
-    plan = []
-    for level in depth_levels(tree):
-        big = dr.gather(m.UInt32, tree.count, level) >= gamma
-        plan.append(dr.gather(m.UInt32, level, dr.compress(big)))
-    return plan
+    They are found in one top-down pass before the bottom-up loop, not level by level
+    inside it: a node's leaf count cannot change in a round before its own level is
+    processed (restructuring only rewires its descendants), and ``dr.compress`` waits for
+    all queued kernels, so picking the roots in the bottom-up loop stalled it once per
+    level. The pass descends only through nodes with ``gamma`` leaves or more (one
+    compress per level instead of two: a full level, then its roots)."""
+    return depth_levels(tree, gamma)
 
 
 def optimise_rounds(

@@ -75,22 +75,28 @@ def children_of(tree: WorkTree, nodes: Any) -> Any:
     )
 
 
-def depth_levels(tree: WorkTree) -> list:
-    """Internal node ids grouped by depth, root level first (one small kernel per level).
+def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
+    """Internal node ids grouped by depth, root level first (one small kernel per level);
+    only nodes with at least ``min_count`` leaves if given.
 
     Processing these lists deepest first visits every node after all its descendants:
     the level-wise equivalent of Karras' bottom-up traversal with atomic counters,
-    without relying on the ordering of relaxed atomics.
+    without relying on the ordering of relaxed atomics. The nodes with ``min_count``
+    leaves or more are a top part of the tree (a parent has more leaves than its child),
+    so the descent stops below them: the same lists as filtering each full level.
     """
     m, ni = tree.m, tree.n_internal
-    if ni == 0:
+    if ni == 0 or dr.gather(m.UInt32, tree.count, m.UInt32(0))[0] < min_count:
         return []
     frontier = m.UInt32([0])
     levels = []
     while len(frontier) > 0:
         levels.append(frontier)
         kids = children_of(tree, frontier)
-        keep = dr.compress(kids < tree.opaque(ni))
+        go = kids < tree.opaque(ni)
+        if min_count > 0:
+            go &= dr.gather(m.UInt32, tree.count, kids) >= tree.opaque(min_count)
+        keep = dr.compress(go)
         if len(keep) == 0:
             break
         frontier = dr.gather(m.UInt32, kids, keep)
