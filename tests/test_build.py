@@ -280,6 +280,28 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     assert report["rounds_run"] == 3
 
 
+def test_round_plan_is_each_level_filtered_by_leaf_count() -> None:
+    """The round plan descends only through nodes with >= gamma leaves: its lists must be
+    the full depth levels filtered by that count, level for level and in order."""
+    import drjit.llvm as m
+    from drjit.llvm import UInt32
+    from trbvh.drjit_kernels import build as B
+    from trbvh.drjit_kernels.work_tree import depth_levels
+
+    pos, idx = random_soup(3000, seed=12)
+    p, i, _, nf = B._as_arrays(m, pos, idx)
+    lo, hi = B.triangle_boxes(m, p, i, nf)
+    ctx = (BuildConfig(), B._Timer(), None, nf)
+    tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, {"decisions": []}, last=1)
+    count = np.asarray(tree.count)
+    full = [np.asarray(level) for level in depth_levels(tree)]
+    for gamma in (7, 14, 28, 3000, 3001):
+        want = [lv[count[lv] >= gamma] for lv in full]
+        want = [lv for lv in want if len(lv)]
+        got = [np.asarray(lv) for lv in B._round_plan(tree, gamma)]
+        assert len(got) == len(want) and all(map(np.array_equal, got, want))
+
+
 def test_build_cli_counts_kernel_launches(tmp_path, capsys) -> None:
     """``trbvh build --kernels``: the launches of one warm build by kind, in the report."""
     import json
