@@ -46,7 +46,7 @@ def concat(parts: list) -> Any:
         return parts[0]
     t = type(parts[0])
     m = module_of(parts[0])
-    out = dr.zeros(t, sum(dr.width(p) for p in parts))
+    out = dr.empty(t, sum(dr.width(p) for p in parts))  # every element written below
     offset = 0
     for p in parts:
         dr.scatter(out, p, dr.arange(m.UInt32, dr.width(p)) + dr.opaque(m.UInt32, offset))

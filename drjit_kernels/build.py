@@ -200,7 +200,7 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
     ni = nf - 1
     child = m.UInt32()
     if ni:
-        child = dr.zeros(m.UInt32, 2 * ni)
+        child = dr.empty(m.UInt32, 2 * ni)  # both halves scattered below
         i = dr.arange(m.UInt32, ni)
         dr.scatter(child, left, 2 * i)
         dr.scatter(child, right, 2 * i + 1)
@@ -330,7 +330,7 @@ def _refs(m: Any, pos: Any, idx: Any, tri_of: Any, out: dict, dedup: bool) -> tu
     order as a stable sort by (leaf, key), without the sort: ranks inside the <= max_leaf
     slots of each leaf (a 64-bit argsort was 13% of a pre-split conference build)."""
     n, num_leaves = dr.width(tri_of), dr.width(out["leaf_count"])
-    grouped = dr.zeros(m.UInt32, n)  # the sorted primitive in each slot
+    grouped = dr.empty(m.UInt32, n)  # the sorted primitive in each slot (a permutation)
     dr.scatter(grouped, dr.arange(m.UInt32, n), out["slot_of_prim"])
     leaf = dr.gather(m.UInt32, out["leaf_of_prim"], grouped)
     start = dr.gather(m.UInt32, out["leaf_first"], leaf)
@@ -349,7 +349,7 @@ def _refs(m: Any, pos: Any, idx: Any, tri_of: Any, out: dict, dedup: bool) -> tu
         keep = True
         count, first = out["leaf_count"], out["leaf_first"]
     total = int(dr.sum(count)[0]) if num_leaves else 0
-    ref_tri = dr.zeros(m.UInt32, total)
+    ref_tri = dr.empty(m.UInt32, total)  # one kept slot per reference
     dr.scatter(ref_tri, tri, dr.gather(m.UInt32, first, leaf) + rank, keep)
     j = dr.arange(m.UInt32, 9 * total)
     tri = dr.gather(m.UInt32, ref_tri, j // 9)

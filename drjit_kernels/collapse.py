@@ -42,25 +42,26 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     sorted primitive), ``num_leaves`` and ``depth`` (levels of internal nodes).
     """
     m, n, ni = tree.m, tree.n, tree.n_internal
-    leaf_of_prim = dr.zeros(m.UInt32, n)
     is_leaf_node = leaf_choice(tree, cm) if ni else None
     if ni == 0 or dr.gather(m.Bool, is_leaf_node, m.UInt32(0))[0]:
         return dict(
             node_bounds=m.Float(),
             node_child=m.UInt32(),
             root=LEAF_BIT,
-            leaf_of_prim=leaf_of_prim,
+            leaf_of_prim=dr.zeros(m.UInt32, n),
             slot_of_prim=dr.arange(m.UInt32, n),
             leaf_first=m.UInt32([0]),
             leaf_count=m.UInt32([n]),
             num_leaves=1,
             depth=0,
         )
-    node_bounds = dr.zeros(m.Float, 12 * ni)
-    node_child = dr.zeros(m.UInt32, 2 * ni)
+    # Uninitialised (a memset of these was ~4% of a kitchen build): the levels write
+    # every slot of the 2 * base children and 12 * base bounds that are read back.
+    node_bounds = dr.empty(m.Float, 12 * ni)
+    node_child = dr.empty(m.UInt32, 2 * ni)
     # The tree node behind each child slot: for the leaf slots, the collapsed subtree to
     # descend afterwards (its leaf id is in node_child), gathered once after the loop.
-    slot_node = dr.zeros(m.UInt32, 2 * ni)
+    slot_node = dr.empty(m.UInt32, 2 * ni)
     frontier, base, leaves, depth = m.UInt32([0]), 0, 0, 0
     ni_ = tree.opaque(ni)
     while len(frontier) > 0:
@@ -100,7 +101,8 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     owners = dr.gather(m.UInt32, slot_node, leaf_slot)
     leaf_count = dr.gather(m.UInt32, tree.count, owners)
     leaf_first = dr.prefix_sum(leaf_count)
-    slot_of_prim = dr.zeros(m.UInt32, n)
+    leaf_of_prim = dr.empty(m.UInt32, n)  # _descend writes every primitive's
+    slot_of_prim = dr.empty(m.UInt32, n)
     ids = dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1)
     _descend(tree, owners, ids, leaf_first, leaf_of_prim, slot_of_prim)
     idx_b = dr.arange(m.UInt32, 12 * base)
