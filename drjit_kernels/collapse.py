@@ -55,13 +55,17 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
             num_leaves=1,
             depth=0,
         )
-    # Uninitialised (a memset of these was ~4% of a kitchen build): the levels write
-    # every slot of the 2 * base children and 12 * base bounds that are read back.
-    node_bounds = dr.empty(m.Float, 12 * ni)
-    node_child = dr.empty(m.UInt32, 2 * ni)
+    # Sized for the nodes that did not choose the leaf option, an upper bound of the
+    # collapsed tree's internal nodes (~45% of the binary tree's: sizing for all of them
+    # made this the build's memory peak). Uninitialised (a memset of these was ~4% of a
+    # kitchen build): the levels write every slot of the 2 * base children and 12 * base
+    # bounds that are read back.
+    cap = int(dr.count(~is_leaf_node)[0])
+    node_bounds = dr.empty(m.Float, 12 * cap)
+    node_child = dr.empty(m.UInt32, 2 * cap)
     # The tree node behind each child slot: for the leaf slots, the collapsed subtree to
     # descend afterwards (its leaf id is in node_child), gathered once after the loop.
-    slot_node = dr.empty(m.UInt32, 2 * ni)
+    slot_node = dr.empty(m.UInt32, 2 * cap)
     frontier, base, leaves, depth = m.UInt32([0]), 0, 0, 0
     ni_ = tree.opaque(ni)
     while len(frontier) > 0:
@@ -105,9 +109,10 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     slot_of_prim = dr.empty(m.UInt32, n)
     ids = dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1)
     _descend(tree, owners, ids, leaf_first, leaf_of_prim, slot_of_prim)
-    idx_b = dr.arange(m.UInt32, 12 * base)
+    if base < cap:
+        node_bounds = dr.gather(m.Float, node_bounds, dr.arange(m.UInt32, 12 * base))
     return dict(
-        node_bounds=dr.gather(m.Float, node_bounds, idx_b),
+        node_bounds=node_bounds,
         node_child=refs,
         root=0,
         leaf_of_prim=leaf_of_prim,
