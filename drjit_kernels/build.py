@@ -63,8 +63,8 @@ class BuildConfig:
     and only the kept one is finished (``_choose_by_sah``; ~1.6x the build time on the
     scenes past the statistic); ``split_beta``: the budget, extra references per
     triangle; ``split_max``: splits per triangle at most (not in the paper, see
-    split.py). The default is ``'off'`` because ``'auto'``'s second tree costs 1.4-3.1x
-    Mitsuba's build instead of ~1x for ray-count gains on a third of the corpus; pass
+    split.py). The default is ``'off'`` because ``'auto'``'s second tree costs 1.2-2.3x
+    Mitsuba's build instead of 0.6-1.4x for ray-count gains on a third of the corpus; pass
     ``'auto'`` when a render traces many rays per build.
     """
 
