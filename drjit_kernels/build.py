@@ -344,11 +344,11 @@ def _refs(m: Any, pos: Any, idx: Any, tri_of: Any, out: dict, dedup: bool) -> tu
         count = dr.zeros(m.UInt32, num_leaves)
         dr.scatter_reduce(dr.ReduceOp.Add, count, 1, leaf, keep)
         first = dr.prefix_sum(count)
+        total = int(dr.sum(count)[0])
     else:
         rank, _ = _leaf_rank(m, grouped, start, count)
-        keep = True
+        keep, total = True, n
         count, first = out["leaf_count"], out["leaf_first"]
-    total = int(dr.sum(count)[0]) if num_leaves else 0
     ref_tri = dr.empty(m.UInt32, total)  # one kept slot per reference
     dr.scatter(ref_tri, tri, dr.gather(m.UInt32, first, leaf) + rank, keep)
     j = dr.arange(m.UInt32, 9 * total)
