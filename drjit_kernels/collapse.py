@@ -39,7 +39,9 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     """Flat nodes, leaves and per-primitive leaf ids of the collapsed tree.
 
     Returns ``node_bounds``, ``node_child``, ``root``, ``leaf_of_prim`` (leaf id of each
-    sorted primitive), ``num_leaves`` and ``depth`` (levels of internal nodes).
+    sorted primitive), ``slot_of_prim`` (its slot in its leaf's range), ``leaf_first`` /
+    ``leaf_count`` (each leaf's slot range, duplicates of pre-split pieces included),
+    ``num_leaves`` and ``depth`` (levels of internal nodes).
     """
     m, n, ni = tree.m, tree.n, tree.n_internal
     is_leaf_node = leaf_choice(tree, cm) if ni else None
