@@ -109,8 +109,7 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     leaf_first = dr.prefix_sum(leaf_count)
     leaf_of_prim = dr.empty(m.UInt32, n)  # _descend writes every primitive's
     slot_of_prim = dr.empty(m.UInt32, n)
-    ids = dr.gather(m.UInt32, refs, leaf_slot) & (LEAF_BIT - 1)
-    _descend(tree, owners, ids, leaf_first, leaf_of_prim, slot_of_prim)
+    _descend(tree, owners, leaf_first, leaf_of_prim, slot_of_prim)
     if base < cap:
         node_bounds = dr.gather(m.Float, node_bounds, dr.arange(m.UInt32, 12 * base))
     return dict(
@@ -126,15 +125,13 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     )
 
 
-def _descend(
-    tree: WorkTree, nodes: Any, ids: Any, first: Any, leaf_of_prim: Any, slot_of_prim: Any
-) -> None:
+def _descend(tree: WorkTree, nodes: Any, first: Any, leaf_of_prim: Any, slot_of_prim: Any) -> None:
     """Give every primitive the id of the leaf whose collapsed subtree holds it and a slot
-    of that leaf's range: ``nodes`` = the subtree roots (tree nodes), ``ids`` = their leaf
-    ids, ``first`` = each leaf's first slot. A left child's primitives take the first
+    of that leaf's range: ``nodes[j]`` = the subtree root (tree node) of leaf ``j``,
+    ``first`` = each leaf's first slot. A left child's primitives take the first
     ``count(left)`` slots of its parent's, the right child's the rest."""
     m, ni = tree.m, tree.opaque(tree.n_internal)
-    off = dr.gather(m.UInt32, first, ids)
+    ids, off = dr.arange(m.UInt32, dr.width(nodes)), first
     while len(nodes) > 0:
         prim = nodes >= ni
         dr.scatter(leaf_of_prim, ids, nodes - ni, prim)

@@ -131,12 +131,12 @@ def _as_local(values: list, like: Any) -> Any:
     return out
 
 
-def _chain(values: list, s: Any, first: int) -> Any:
-    """values[s] for a per-lane s (registers cannot be indexed dynamically)."""
-    out = values[first]
-    for c in range(first + 1, len(values)):
-        if values[c] is not None:
-            out = dr.select(s == c, values[c], out)
+def _chain(values: list, s: Any) -> Any:
+    """values[s] for a per-lane s (registers cannot be indexed dynamically); values[0]
+    where s is out of range."""
+    out = values[0]
+    for c in range(1, len(values)):
+        out = dr.select(s == c, values[c], out)
     return out
 
 
@@ -187,10 +187,8 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
         p = _best_partition(m, copt_at, s)
         for sub in (p, s ^ p):
             single = dr.popcnt(sub) == 1
-            as_leaf = _chain(leaves, dr.tzcnt(sub), 0)
-            as_node = internal[1]
-            for k in range(2, n - 1):
-                as_node = dr.select(nxt == k, internal[k], as_node)
+            as_leaf = _chain(leaves, dr.tzcnt(sub))
+            as_node = _chain(internal, nxt)  # nxt is in 1 .. n-2 wherever it is used
             for k in range(1, n - 1):
                 slot_set[k] = dr.select(~single & (nxt == k), sub, slot_set[k])
             writes.append(dr.select(single, as_leaf, as_node))

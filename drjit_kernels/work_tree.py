@@ -86,7 +86,7 @@ def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
     so the descent stops below them: the same lists as filtering each full level.
     """
     m, ni = tree.m, tree.n_internal
-    if ni == 0 or dr.gather(m.UInt32, tree.count, m.UInt32(0))[0] < min_count:
+    if ni == 0 or tree.n < min_count:  # the root holds all n leaves
         return []
     frontier = m.UInt32([0])
     levels = []
