@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine (Python >= 3.10 and pip only):
-#   make demo   - create .venv, install trbvh, run `trbvh demo` on the built-in scenes
-#   make test   - create .venv, install trbvh[test], run ruff and the test suite
+#   make demo   - create .venv, install trbvh[test,eval], run `trbvh demo` on the built-in scenes
+#   make test   - create .venv, install trbvh[test,eval], run ruff and the test suite
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
