@@ -24,6 +24,19 @@ def module_of(x: Any) -> ModuleType:
     return m
 
 
+def fmin(a: Any, b: Any) -> Any:
+    """Float min as a compare and a select. ``dr.minimum`` lowers to LLVM's NaN-propagating
+    ``llvm.minimum``, which x86 has no instruction for: in a chain of adds and mins on
+    AVX-512 it took 2.4x the time of this form (measured, docs/platform-findings.md). The
+    builder's operands are never NaN; an exact tie (+-0 included) returns ``b``."""
+    return dr.select(a < b, a, b)
+
+
+def fmax(a: Any, b: Any) -> Any:
+    """Float max as a compare and a select (see ``fmin``)."""
+    return dr.select(a > b, a, b)
+
+
 def module_named(name: str) -> ModuleType:
     """``'llvm'`` or ``'cuda'`` -> the array module."""
     if name == "llvm":

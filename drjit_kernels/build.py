@@ -17,7 +17,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import module_named
+from .backend import fmax, fmin, module_named
 from .collapse import collapse
 from .fit import fit, recost_nodes
 from .layout import Bvh
@@ -32,7 +32,15 @@ from .split import (
 )
 from .treelet import MAX_LEAVES, restructure
 from .treelet_lane import restructure_lane
-from .work_tree import CostModel, WorkTree, area, depth_levels
+from .work_tree import (
+    NODE_FLOATS,
+    CostModel,
+    WorkTree,
+    area,
+    depth_levels,
+    pack_nodes,
+    scatter_records,
+)
 
 # split='auto' keeps the pre-split tree only where its layout SAH is at least this much
 # lower than the unsplit tree's: splitting adds ~30% references (memory, build time), and
@@ -179,7 +187,7 @@ def triangle_boxes(m: Any, pos: Any, idx: Any, nf: int) -> tuple[list, list]:
         vi = dr.gather(m.UInt32, idx, 3 * f + v)
         for k in range(3):
             x = dr.gather(m.Float, pos, 3 * vi + k)
-            lo[k], hi[k] = dr.minimum(lo[k], x), dr.maximum(hi[k], x)
+            lo[k], hi[k] = fmin(lo[k], x), fmax(hi[k], x)
     dr.eval(*lo, *hi)
     return lo, hi
 
@@ -217,9 +225,10 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
     nlo = [node_array(lo[k], 0.0) for k in range(3)]
     nhi = [node_array(hi[k], 0.0) for k in range(3)]
     count = node_array(dr.full(m.UInt32, 1, nf), 0)
-    leaf_area = area([nlo[k] for k in range(3)], [nhi[k] for k in range(3)])
-    cost = cfg.ct * leaf_area
-    tree = WorkTree(m, nf, child, nlo, nhi, count, cost)
+    cost = cfg.ct * area(nlo, nhi)
+    records = dr.empty(m.Float, NODE_FLOATS * (2 * nf - 1))  # every record written here
+    scatter_records(records, pack_nodes(m, nlo, nhi, count, cost), node)
+    tree = WorkTree(m, nf, child, records)
     tree.evaluate()
     return tree, perm
 
@@ -293,11 +302,9 @@ def optimise_rounds(
 def root_sah(tree: WorkTree) -> float:
     """C(root) / A(root): the SAH of the tree as collapse will lay it out."""
     m = tree.m
-    root = m.UInt32(0)
-    lo = [dr.gather(m.Float, a, root) for a in tree.lo]
-    hi = [dr.gather(m.Float, a, root) for a in tree.hi]
+    lo, hi, _, cost = tree.read(m.UInt32(0))
     a = float(area(lo, hi)[0])
-    c = float(dr.gather(m.Float, tree.cost, root)[0])
+    c = float(cost[0])
     return c / a if a > 0 else c
 
 

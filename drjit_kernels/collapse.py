@@ -23,13 +23,11 @@ def leaf_choice(tree: WorkTree, cm: CostModel) -> Any:
     """Per internal node: True where C(n) takes the leaf option."""
     m, ni = tree.m, tree.n_internal
     i = dr.arange(m.UInt32, ni)
-    lo = [dr.gather(m.Float, a, i) for a in tree.lo]
-    hi = [dr.gather(m.Float, a, i) for a in tree.hi]
+    lo, hi, count, _ = tree.read(i)
     a = area(lo, hi)
-    count = dr.gather(m.UInt32, tree.count, i)
     c0 = dr.gather(m.UInt32, tree.child, 2 * i)
     c1 = dr.gather(m.UInt32, tree.child, 2 * i + 1)
-    inner = cm.ci * a + dr.gather(m.Float, tree.cost, c0) + dr.gather(m.Float, tree.cost, c1)
+    inner = cm.ci * a + tree.cost(c0) + tree.cost(c1)
     leaf = leaf_cost(a, count, cm.ct, cm.max_leaf) <= inner
     dr.eval(leaf)
     return leaf
@@ -82,13 +80,10 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         ref = dr.select(final_int, next_ + int_rank, LEAF_BIT | (leaves_ + leaf_rank))
         writes = [(node_child, ref, 2 * base_ + k), (slot_node, kids, 2 * base_ + k)]
         # Child k of frontier node k//2 goes to floats 12*(base + k//2) + 6*(k&1) = 12*base + 6k.
+        lo, hi, _, _ = tree.read(kids)
         for c in range(3):
-            writes.append(
-                (node_bounds, dr.gather(m.Float, tree.lo[c], kids), 12 * base_ + 6 * k + c)
-            )
-            writes.append(
-                (node_bounds, dr.gather(m.Float, tree.hi[c], kids), 12 * base_ + 6 * k + 3 + c)
-            )
+            writes.append((node_bounds, lo[c], 12 * base_ + 6 * k + c))
+            writes.append((node_bounds, hi[c], 12 * base_ + 6 * k + 3 + c))
         # A computed always-true mask (k < 2f <= 2n), from a cached opaque (no new memset)
         scatter_group(writes, k < tree.opaque(2 * n), label="trbvh_collapse_level")
         dr.eval(node_child, node_bounds, slot_node)
@@ -105,7 +100,7 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     leaf_slot = dr.compress((refs & LEAF_BIT) != 0)
     # Leaf ids follow slot order (both are breadth first), so owners[j] is leaf j's.
     owners = dr.gather(m.UInt32, slot_node, leaf_slot)
-    leaf_count = dr.gather(m.UInt32, tree.count, owners)
+    leaf_count = tree.count(owners)
     leaf_first = dr.prefix_sum(leaf_count)
     leaf_of_prim = dr.empty(m.UInt32, n)  # _descend writes every primitive's
     slot_of_prim = dr.empty(m.UInt32, n)
@@ -143,7 +138,7 @@ def _descend(tree: WorkTree, nodes: Any, first: Any, leaf_of_prim: Any, slot_of_
         nodes, ids, off = (dr.gather(m.UInt32, a, inner) for a in (nodes, ids, off))
         k = dr.arange(m.UInt32, 2 * len(nodes))
         left = dr.gather(m.UInt32, tree.child, 2 * dr.gather(m.UInt32, nodes, k // 2))
-        skip = dr.select((k & 1) == 1, dr.gather(m.UInt32, tree.count, left), 0)
+        skip = dr.select((k & 1) == 1, tree.count(left), 0)
         nodes, ids = children_of(tree, nodes), dr.gather(m.UInt32, ids, k // 2)
         off = dr.gather(m.UInt32, off, k // 2) + skip
         dr.eval(nodes, ids, off)

@@ -10,25 +10,36 @@ from typing import Any
 
 import drjit as dr
 
-from .work_tree import CostModel, WorkTree, area, depth_levels, leaf_cost
+from .backend import fmax, fmin, module_of
+from .work_tree import (
+    CostModel,
+    WorkTree,
+    area,
+    cost_index,
+    depth_levels,
+    leaf_cost,
+    pack_nodes,
+    read_nodes,
+    scatter_records,
+)
 
 
 def _refit_values(arrays: tuple, nodes: Any, model: tuple) -> tuple:
-    """Boxes, counts and costs of internal ``nodes`` from their children (pure)."""
-    child, lo_a, hi_a, count_a, cost_a = arrays[0], arrays[1:4], arrays[4:7], arrays[7], arrays[8]
+    """The records (two 4-float halves, ``work_tree.pack_nodes``) of internal ``nodes``
+    from their children (pure). ``arrays`` = (child, node records) of the tree."""
+    child, rec = arrays
     ci, ct, max_leaf = model
-    m = type(nodes)
-    c0 = dr.gather(m, child, 2 * nodes)
-    c1 = dr.gather(m, child, 2 * nodes + 1)
-    f = type(cost_a)
-    lo = [dr.minimum(dr.gather(f, a, c0), dr.gather(f, a, c1)) for a in lo_a]
-    hi = [dr.maximum(dr.gather(f, a, c0), dr.gather(f, a, c1)) for a in hi_a]
-    count = dr.gather(m, count_a, c0) + dr.gather(m, count_a, c1)
+    m = module_of(nodes)
+    lo0, hi0, n0, cost0 = read_nodes(m, rec, dr.gather(m.UInt32, child, 2 * nodes))
+    lo1, hi1, n1, cost1 = read_nodes(m, rec, dr.gather(m.UInt32, child, 2 * nodes + 1))
+    lo = [fmin(a, b) for a, b in zip(lo0, lo1, strict=True)]
+    hi = [fmax(a, b) for a, b in zip(hi0, hi1, strict=True)]
+    count = n0 + n1
     a = area(lo, hi)
-    inner = ci * a + dr.gather(f, cost_a, c0) + dr.gather(f, cost_a, c1)
-    cost = dr.minimum(inner, leaf_cost(a, count, ct, max_leaf))
-    dr.eval(lo, hi, count, cost)
-    return lo, hi, count, cost
+    cost = fmin(ci * a + cost0 + cost1, leaf_cost(a, count, ct, max_leaf))
+    halves = pack_nodes(m, lo, hi, count, cost)
+    dr.eval(halves)
+    return halves
 
 
 # Launched once per tree level and round: freezing skips re-tracing it every time.
@@ -37,32 +48,27 @@ _refit_frozen = dr.freeze(_refit_values, warn_after=1000)
 
 def fit_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) -> None:
     """Refit the internal ``nodes`` (no two in one ancestor chain) from their children."""
-    arrays = (tree.child, *tree.lo, *tree.hi, tree.count, tree.cost)
     fn = _refit_frozen if freeze else _refit_values
-    lo, hi, count, cost = fn(arrays, nodes, (cm.ci, cm.ct, cm.max_leaf))
+    halves = fn((tree.child, tree.node), nodes, (cm.ci, cm.ct, cm.max_leaf))
     # Scatter outside the frozen function and after evaluating the values: pending
-    # reads of the tree would otherwise force a copy of each target array.
-    for k in range(3):
-        dr.scatter(tree.lo[k], lo[k], nodes)
-        dr.scatter(tree.hi[k], hi[k], nodes)
-    dr.scatter(tree.count, count, nodes)
-    dr.scatter(tree.cost, cost, nodes)
+    # reads of the tree would otherwise force a copy of the target array.
+    scatter_records(tree.node, halves, nodes)
     tree.evaluate()
 
 
 def recost_expr(arrays: tuple, nodes: Any, model: tuple) -> Any:
     """C(n) of internal ``nodes`` from their own box and count and their children's costs
     (unevaluated: the treelet DP computes its roots' costs with it in its own kernel).
-    ``arrays`` = (child, lo x3, hi x3, count, cost) of the tree."""
-    child, lo_a, hi_a, count_a, cost_a = arrays[0], arrays[1:4], arrays[4:7], arrays[7], arrays[8]
+    ``arrays`` = (child, node records) of the tree."""
+    child, rec = arrays
     ci, ct, max_leaf = model
-    m, f = type(nodes), type(cost_a)
-    c0 = dr.gather(m, child, 2 * nodes)
-    c1 = dr.gather(m, child, 2 * nodes + 1)
-    a = area([dr.gather(f, x, nodes) for x in lo_a], [dr.gather(f, x, nodes) for x in hi_a])
-    count = dr.gather(m, count_a, nodes)
-    inner = ci * a + dr.gather(f, cost_a, c0) + dr.gather(f, cost_a, c1)
-    return dr.minimum(inner, leaf_cost(a, count, ct, max_leaf))
+    m = module_of(nodes)
+    lo, hi, count, _ = read_nodes(m, rec, nodes)
+    c0 = dr.gather(m.UInt32, child, 2 * nodes)
+    c1 = dr.gather(m.UInt32, child, 2 * nodes + 1)
+    a = area(lo, hi)
+    cost0, cost1 = (dr.gather(m.Float, rec, cost_index(c)) for c in (c0, c1))
+    return fmin(ci * a + cost0 + cost1, leaf_cost(a, count, ct, max_leaf))
 
 
 def _recost_values(arrays: tuple, nodes: Any, model: tuple) -> Any:
@@ -77,11 +83,10 @@ _recost_frozen = dr.freeze(_recost_values, warn_after=1000)
 def recost_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) -> None:
     """Refresh only C(n) of ``nodes``: during treelet rounds a node's box and count never
     change (restructuring below it keeps its set of triangles), its children's costs do."""
-    arrays = (tree.child, *tree.lo, *tree.hi, tree.count, tree.cost)
     fn = _recost_frozen if freeze else _recost_values
-    cost = fn(arrays, nodes, (cm.ci, cm.ct, cm.max_leaf))
-    dr.scatter(tree.cost, cost, nodes)
-    dr.eval(tree.cost)
+    cost = fn((tree.child, tree.node), nodes, (cm.ci, cm.ct, cm.max_leaf))
+    dr.scatter(tree.node, cost, cost_index(nodes))
+    dr.eval(tree.node)
 
 
 def fit(tree: WorkTree, cm: CostModel, freeze: bool = True) -> list:

@@ -21,6 +21,7 @@ from typing import Any
 
 import drjit as dr
 
+from .backend import fmax
 from .layout import LEAF_BIT, Bvh
 
 _INDEX_MASK = ~LEAF_BIT & 0xFFFFFFFF  # a Python int; ~LEAF_BIT alone is negative
@@ -37,7 +38,7 @@ def _slot_areas(m: ModuleType, bounds: Any, slot: Any) -> Any:
     """Surface area (Float64) of the boxes stored in the given child slots."""
     c = [m.Float64(dr.gather(m.Float, bounds, 6 * slot + k)) for k in range(6)]
     # An inverted (empty) box has no area rather than a negative one.
-    dx, dy, dz = (dr.maximum(c[k + 3] - c[k], 0.0) for k in range(3))
+    dx, dy, dz = (fmax(c[k + 3] - c[k], 0.0) for k in range(3))
     return 2.0 * (dx * dy + dy * dz + dz * dx)
 
 

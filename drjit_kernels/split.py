@@ -60,7 +60,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import concat, module_of
+from .backend import concat, fmax, fmin, module_of
 from .morton import BITS_PER_AXIS
 
 # Upper bound on splits of one triangle. Not in the paper: with the paper's priority a few
@@ -260,7 +260,7 @@ def _weighted_excess(m: Any, pos: Any, idx: Any, lo: list, hi: list, grid: _Grid
     ok = valid & (a_ideal > 0)
     # X^i with i = -level: weight 1/2 for the root median plane, halving per level.
     w = dr.exp2(-m.Float64(level) * math.log2(x))
-    excess = dr.select(ok, w * dr.maximum(a_aabb - a_ideal, 0.0), 0.0)
+    excess = dr.select(ok, w * fmax(a_aabb - a_ideal, 0.0), 0.0)
     return excess, a_aabb, ok
 
 
@@ -367,8 +367,8 @@ def clip_box(m: Any, v: list, blo: list, bhi: list) -> tuple[list, list]:
 
     def add(p: list, ok: Any) -> None:
         for k in range(3):
-            acc_lo[k] = dr.select(ok, dr.minimum(acc_lo[k], p[k]), acc_lo[k])
-            acc_hi[k] = dr.select(ok, dr.maximum(acc_hi[k], p[k]), acc_hi[k])
+            acc_lo[k] = dr.select(ok, fmin(acc_lo[k], p[k]), acc_lo[k])
+            acc_hi[k] = dr.select(ok, fmax(acc_hi[k], p[k]), acc_hi[k])
 
     # (a) vertices of T inside B.
     for a in range(3):
@@ -416,19 +416,15 @@ def clip_box(m: Any, v: list, blo: list, bhi: list) -> tuple[list, list]:
     for k in range(3):
         lo32 = m.Float(acc_lo[k])
         hi32 = m.Float(acc_hi[k])
-        lo32 = dr.select(
-            f64(lo32) > acc_lo[k], lo32 - dr.maximum(dr.abs(lo32) * 2.0**-23, 1e-38), lo32
-        )
-        hi32 = dr.select(
-            f64(hi32) < acc_hi[k], hi32 + dr.maximum(dr.abs(hi32) * 2.0**-23, 1e-38), hi32
-        )
-        out_lo.append(dr.maximum(lo32, blo[k]))
-        out_hi.append(dr.minimum(hi32, bhi[k]))
+        lo32 = dr.select(f64(lo32) > acc_lo[k], lo32 - fmax(dr.abs(lo32) * 2.0**-23, 1e-38), lo32)
+        hi32 = dr.select(f64(hi32) < acc_hi[k], hi32 + fmax(dr.abs(hi32) * 2.0**-23, 1e-38), hi32)
+        out_lo.append(fmax(lo32, blo[k]))
+        out_hi.append(fmin(hi32, bhi[k]))
     return out_lo, out_hi
 
 
 def _longest(lo: list, hi: list) -> Any:
-    return dr.maximum(dr.maximum(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2])
+    return fmax(fmax(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2])
 
 
 def _split_step(

@@ -38,8 +38,8 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import module_named, scatter_group
-from .work_tree import CostModel, WorkTree, area, leaf_cost
+from .backend import fmax, fmin, module_named, scatter_group
+from .work_tree import CostModel, WorkTree, area, leaf_cost, pack_nodes
 
 GROUP = 32  # lanes per treelet: one warp
 MAX_LEAVES = 8  # stride of the per-treelet leaf tables
@@ -133,8 +133,7 @@ def form_treelets(tree: WorkTree, roots: Any, n: int) -> tuple[TreeletLeaves, li
     ni = tree.opaque(tree.n_internal)
 
     def node_area(x: Any) -> Any:
-        lo = [dr.gather(m.Float, a, x) for a in tree.lo]
-        hi = [dr.gather(m.Float, a, x) for a in tree.hi]
+        lo, hi, _, _ = tree.read(x)
         return dr.select(x < ni, area(lo, hi), -1.0)  # tree leaves cannot be expanded
 
     def children(x: Any) -> tuple[Any, Any]:
@@ -176,10 +175,7 @@ def _gather_leaves(tree: WorkTree, roots: Any, leaves: list, n: int) -> TreeletL
     scatter_group(writes, g < dr.opaque(m.UInt32, t), label="trbvh_treelet_leaf_ids")
     dr.eval(ids)
     valid = (dr.arange(m.UInt32, t * MAX_LEAVES) % MAX_LEAVES) < n
-    lo = [dr.gather(m.Float, a, ids, valid) for a in tree.lo]
-    hi = [dr.gather(m.Float, a, ids, valid) for a in tree.hi]
-    count = dr.gather(m.UInt32, tree.count, ids, valid)
-    cost = dr.gather(m.Float, tree.cost, ids, valid)
+    lo, hi, count, cost = tree.read(ids, valid)
     dr.eval(*lo, *hi, count, cost)
     return TreeletLeaves(m, t, n, ids, lo, hi, count, cost)
 
@@ -193,8 +189,8 @@ def _subset_box(leaves: TreeletLeaves, s: Any, lane_leaves: list) -> tuple:
     for j, (llo, lhi, lcount) in enumerate(lane_leaves):
         inside = (s & (1 << j)) != 0
         for k in range(3):
-            lo[k] = dr.select(inside, dr.minimum(lo[k], llo[k]), lo[k])
-            hi[k] = dr.select(inside, dr.maximum(hi[k], lhi[k]), hi[k])
+            lo[k] = dr.select(inside, fmin(lo[k], llo[k]), lo[k])
+            hi[k] = dr.select(inside, fmax(hi[k], lhi[k]), hi[k])
         count = dr.select(inside, count + lcount, count)
     return lo, hi, count
 
@@ -246,7 +242,7 @@ def _finish(
 ) -> Any:
     """c_opt(S) from its best partition cost: internal node or one leaf, cheaper wins."""
     inner = cm.ci * dr.gather(m.Float, tab.area, idx, active) + split_cost
-    return dr.minimum(inner, dr.gather(m.Float, tab.leaf_cost, idx, active))
+    return fmin(inner, dr.gather(m.Float, tab.leaf_cost, idx, active))
 
 
 def _store(tab: SubsetTables, idx: Any, copt: Any, split: Any, active: Any) -> None:
@@ -325,11 +321,11 @@ def reassemble(
     m, n, t = tree.m, leaves.n, leaves.groups
     size = 1 << n
     g = dr.arange(m.UInt32, t)
-    rewrite = root_cost < dr.gather(m.Float, tree.cost, roots)
+    rewrite = root_cost < tree.cost(roots)
     lane_leaves = _lane_leaves(leaves, g)
     slot_set = [dr.full(m.UInt32, size - 1, t)] + [dr.zeros(m.UInt32, t) for _ in range(n - 2)]
     nxt = dr.full(m.UInt32, 1, t)
-    writes = []  # (array name, value, index)
+    writes = []  # (target array, value, index)
     for j in range(n - 1):
         s = slot_set[j]
         node = internal[j]
@@ -342,19 +338,13 @@ def reassemble(
                 as_node = dr.select(nxt == k, internal[k], as_node)
             for k in range(1, n - 1):
                 slot_set[k] = dr.select(~single & (nxt == k), sub, slot_set[k])
-            writes.append(("child", dr.select(single, as_leaf, as_node), 2 * node + side))
+            writes.append((tree.child, dr.select(single, as_leaf, as_node), 2 * node + side))
             nxt = dr.select(single, nxt, nxt + 1)
         lo, hi, count = _subset_box(leaves, s, lane_leaves)
-        writes += [("lo", lo, node), ("hi", hi, node), ("count", count, node), ("cost", cost, node)]
-    values = [w[1] for w in writes]
-    dr.eval(values, rewrite)
-    flat = []
-    for name, value, idx in writes:
-        if name in ("lo", "hi"):
-            flat += [(getattr(tree, name)[k], value[k], idx) for k in range(3)]
-        else:
-            flat.append((getattr(tree, name), value, idx))
-    scatter_group(flat, rewrite, label="trbvh_treelet_reassemble")
+        a, b = pack_nodes(m, lo, hi, count, cost)
+        writes += [(tree.node, a, 2 * node), (tree.node, b, 2 * node + 1)]
+    dr.eval([w[1] for w in writes], rewrite)
+    scatter_group(writes, rewrite, label="trbvh_treelet_reassemble")
     tree.evaluate()
     return rewrite
 

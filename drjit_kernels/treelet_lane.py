@@ -26,19 +26,19 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import module_of, scatter_group
+from .backend import fmax, fmin, module_of, scatter_group
 from .fit import recost_expr
 from .treelet import partitions
-from .work_tree import area, leaf_cost
+from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
 
 
 def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, list]:
     """Expand the largest-area treelet leaf until there are n leaves (as treelet.py)."""
-    child, lo, hi = arrays[0], arrays[1:4], arrays[4:7]
+    child, rec = arrays
 
     def node_area(x: Any) -> Any:
-        box = [dr.gather(m.Float, a, x) for a in (*lo, *hi)]
-        return dr.select(x < ni, area(box[:3], box[3:]), -1.0)
+        lo, hi, _, _ = read_nodes(m, rec, x)
+        return dr.select(x < ni, area(lo, hi), -1.0)
 
     def children(x: Any) -> tuple[Any, Any]:
         ok = x < ni
@@ -67,35 +67,32 @@ def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, lis
     return leaves, internal
 
 
-def _dp(m: Any, arrays: tuple, leaves: list, n: int, model: tuple) -> tuple[list, list]:
+def _dp(leaf_data: list, n: int, model: tuple) -> tuple[list, list]:
     """c_opt of every subset, in registers. Only the minimum over the partitions is kept
     here (add + min per partition): tracking the arg-min too (a compare and a select per
     partition, and 120 more live registers to the write-back) made the DP kernel
     measurably slower; the write-back finds the partitions of the <= n - 1 subsets it
-    visits again (``_best_partition``), with the same sums and tie-breaking."""
-    lo_a, hi_a, count_a, cost_a = arrays[1:4], arrays[4:7], arrays[7], arrays[8]
+    visits again (``_best_partition``), with the same sums and tie-breaking.
+    ``leaf_data``: (lo, hi, count, cost) of each treelet leaf."""
     ci, ct, max_leaf = model
     size = 1 << n
     lo, hi, count, copt = [None] * size, [None] * size, [None] * size, [None] * size
-    for j, x in enumerate(leaves):
+    for j, (llo, lhi, lcount, lcost) in enumerate(leaf_data):
         s = 1 << j
-        lo[s] = [dr.gather(m.Float, a, x) for a in lo_a]
-        hi[s] = [dr.gather(m.Float, a, x) for a in hi_a]
-        count[s] = dr.gather(m.UInt32, count_a, x)
-        copt[s] = dr.gather(m.Float, cost_a, x)
+        lo[s], hi[s], count[s], copt[s] = llo, lhi, lcount, lcost
     for s in range(1, size):
         if s & (s - 1) == 0:
             continue
         rest, low = s & (s - 1), s & -s
-        lo[s] = [dr.minimum(lo[rest][k], lo[low][k]) for k in range(3)]
-        hi[s] = [dr.maximum(hi[rest][k], hi[low][k]) for k in range(3)]
+        lo[s] = [fmin(lo[rest][k], lo[low][k]) for k in range(3)]
+        hi[s] = [fmax(hi[rest][k], hi[low][k]) for k in range(3)]
         count[s] = count[rest] + count[low]
         best = None
         for p in partitions(s):
             c = copt[p] + copt[s ^ p]
-            best = c if best is None else dr.minimum(best, c)
+            best = c if best is None else fmin(c, best)
         a = area(lo[s], hi[s])
-        copt[s] = dr.minimum(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
+        copt[s] = fmin(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
     return copt, [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
 
 
@@ -149,26 +146,25 @@ def _union(leaf_data: list, s: Any) -> tuple[list, list, Any]:
             hi = [dr.select(inside, v, -dr.inf) for v in lhi]
             count = dr.select(inside, lcount, 0)
             continue
-        lo = [dr.select(inside, dr.minimum(a, v), a) for a, v in zip(lo, llo, strict=True)]
-        hi = [dr.select(inside, dr.maximum(a, v), a) for a, v in zip(hi, lhi, strict=True)]
+        lo = [dr.select(inside, fmin(a, v), a) for a, v in zip(lo, llo, strict=True)]
+        hi = [dr.select(inside, fmax(a, v), a) for a, v in zip(hi, lhi, strict=True)]
         count = dr.select(inside, count + lcount, count)
     return lo, hi, count
 
 
 def _write_targets(n: int, internal: list) -> tuple[list, list]:
-    """Which tree array each write-back value goes to (index into ``restructure_lane``'s
-    ``arrays``) and at which index, in the order ``_rebuild`` produces them: per internal
-    node its two children, then (except the treelet root) its box and count, then its
-    cost. The indices depend only on the treelet's internal nodes, not on the new
-    topology, so they stay outside the write-back's ``if`` (its outputs would be one array
-    each; here the ~50 indices of a treelet are 18 shared arrays: 23 B/triangle less peak
-    memory, measured on a 200K-triangle soup)."""
+    """Which tree array each write-back value goes to (0: ``child``, 1: the node records)
+    and at which index, in the order ``_rebuild`` produces them: per internal node its
+    two children, then its record as two 4-float halves, except the treelet root, which
+    keeps its box and count and gets only its cost. The indices depend only on the
+    treelet's internal nodes, not on the new topology, so they stay outside the
+    write-back's ``if`` (its outputs would be one array each)."""
     targets, index = [], []
     for j in range(n - 1):
         node = internal[j]
-        box = [1, 4, 2, 5, 3, 6, 7] if j > 0 else []
-        targets += [0, 0] + box + [8]
-        index += [2 * node, 2 * node + 1] + [node] * len(box) + [node]
+        fields = range(NODE_FLOATS) if j > 0 else [NODE_FLOATS - 1]
+        targets += [0, 0] + [1] * len(fields)
+        index += [2 * node, 2 * node + 1] + [NODE_FLOATS * node + k for k in fields]
     return targets, index
 
 
@@ -193,19 +189,19 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
                 slot_set[k] = dr.select(~single & (nxt == k), sub, slot_set[k])
             writes.append(dr.select(single, as_leaf, as_node))
             nxt = dr.select(single, nxt, nxt + 1)
-        if j > 0:  # the treelet root keeps its box and count, only its cost changes
+        if j > 0:
             lo, hi, count = _union(leaf_data, s)
-            for k in range(3):
-                writes += [lo[k], hi[k]]
-            writes.append(count)
-        writes.append(copt_at[s])
+            bits = dr.reinterpret_array(m.Float, count)
+            writes += [*lo, *hi, bits, copt_at[s]]
+        else:  # the treelet root keeps its box and count, only its cost changes
+            writes.append(copt_at[s])
     return writes
 
 
 def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) -> Any:
     m = module_of(roots)
     leaves, internal = _form(m, arrays, roots, n, ni)
-    dp = _dp(m, arrays, leaves, n, model)
+    dp = _dp([read_nodes(m, arrays[1], x) for x in leaves], n, model)
     # The root's cost, refreshed here from its children (a descendant treelet may have
     # been rewritten at a deeper level): the refit of the roots, in the DP's kernel.
     fresh = recost_expr(arrays, roots, model)
@@ -213,7 +209,7 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
     rewrite = best < fresh
     root_cost = dr.select(rewrite, best, fresh)
     targets, index = _write_targets(n, internal)
-    types = [m.UInt32 if t in (0, 7) else m.Float for t in targets]
+    types = [m.UInt32 if t == 0 else m.Float for t in targets]
 
     # The write-back runs in a symbolic ``if`` on ``rewrite``: packets with no improved
     # treelet skip it (most of them in later rounds), and its local arrays are real
@@ -241,7 +237,7 @@ def _scatter(arrays: list, roots: Any, out: tuple, tally: Any, everyone: Any) ->
     writes = [
         (arrays[t], v, i, None, rewrite) for t, v, i in zip(targets, values, index, strict=True)
     ]
-    writes.append((arrays[8], root_cost, roots))
+    writes.append((arrays[1], root_cost, cost_index(roots)))
     writes.append((tally, 1, 0, dr.ReduceOp.Add, rewrite))
     scatter_group(writes, everyone, label="trbvh_treelet_scatter")
     dr.eval(arrays, tally)
@@ -257,7 +253,7 @@ def restructure_lane(
     rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf). The
     roots' costs are refreshed from their children first, in the same kernel (the
     rounds' only refit: no other node's subtree changes)."""
-    arrays = [tree.child, *tree.lo, *tree.hi, tree.count, tree.cost]
+    arrays = [tree.child, tree.node]
     fn = _frozen if freeze else _lane_restructure
     out = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model)
     _scatter(arrays, roots, out, tally, roots < tree.opaque(2 * tree.n))
@@ -268,7 +264,16 @@ def lane_root_costs(leaves: Any, cm: Any) -> Any:
     laid out ``g*8 + j``), read through the same ``_dp`` the builder runs."""
     m, n = leaves.m, leaves.n
     g = dr.arange(m.UInt32, leaves.groups)
-    arrays = (None, *leaves.lo, *leaves.hi, leaves.count, leaves.cost)
-    ids = [g * 8 + j for j in range(n)]
-    copt, _ = _dp(m, arrays, ids, n, (cm.ci, cm.ct, cm.max_leaf))
+    data = []
+    for j in range(n):
+        x = g * 8 + j
+        data.append(
+            (
+                [dr.gather(m.Float, a, x) for a in leaves.lo],
+                [dr.gather(m.Float, a, x) for a in leaves.hi],
+                dr.gather(m.UInt32, leaves.count, x),
+                dr.gather(m.Float, leaves.cost, x),
+            )
+        )
+    copt, _ = _dp(data, n, (cm.ci, cm.ct, cm.max_leaf))
     return copt[(1 << n) - 1]

@@ -1,10 +1,17 @@
 """The binary tree the builder works on, before collapse into the flat layout.
 
 One index space for all nodes (see ``radix_tree``): internal nodes ``0 .. n-2``, leaf of
-sorted primitive ``j`` at ``(n-1) + j``. Per node: box (``lo``/``hi``, 3 Float arrays
-each), reference count ``count`` and SAH cost ``cost``; per internal node its two
-children, interleaved in ``child`` (``child[2i]`` left, ``child[2i+1]`` right) so that
-both children of a node are one contiguous pair.
+sorted primitive ``j`` at ``(n-1) + j``. Per node one 32-byte record in ``node`` (8
+floats: box ``lo`` xyz, ``hi`` xyz, reference count as UInt32 bits, SAH cost), read and
+written as two 4-float packets (``read_nodes`` / ``write_nodes``); per internal node its
+two children, interleaved in ``child`` (``child[2i]`` left, ``child[2i+1]`` right).
+
+Why records and not one array per field: the builder's kernels visit nodes scattered
+over the whole tree (a treelet's 13 nodes, a node's two children), and with eight
+separate arrays every node visit touched eight cache lines instead of one. Dr.Jit turns
+a gather of a 4-float array into packet loads: 8 dependent node reads over a 22 MB
+table ran in 86-106 ns per lane against 343-452 as 8 field gathers (measured on this
+machine, docs/platform-findings.md).
 """
 
 from __future__ import annotations
@@ -14,6 +21,8 @@ from types import ModuleType
 from typing import Any
 
 import drjit as dr
+
+from .backend import fmax, scatter_group
 
 
 @dataclass
@@ -26,16 +35,66 @@ class CostModel:
     max_leaf: int = 8
 
 
+NODE_FLOATS = 8  # floats per node record: lo xyz, hi xyz, count (UInt32 bits), cost
+_COUNT, _COST = 6, 7
+
+
+def read_nodes(m: ModuleType, node: Any, idx: Any, active: Any = True) -> tuple:
+    """(lo, hi, count, cost) of the nodes ``idx`` of a record array ``node``: two
+    4-float packet gathers."""
+    a = dr.gather(m.Array4f, node, 2 * idx, active)
+    b = dr.gather(m.Array4f, node, 2 * idx + 1, active)
+    return [a[0], a[1], a[2]], [a[3], b[0], b[1]], dr.reinterpret_array(m.UInt32, b[2]), b[3]
+
+
+def pack_nodes(m: ModuleType, lo: list, hi: list, count: Any, cost: Any) -> tuple:
+    """The two 4-float halves of the records (lo, hi, count, cost), for ``write_nodes``
+    or for a caller's own grouped scatters (at ``2 * idx`` and ``2 * idx + 1``)."""
+    bits = dr.reinterpret_array(m.Float, m.UInt32(count))
+    return m.Array4f(lo[0], lo[1], lo[2], hi[0]), m.Array4f(hi[1], hi[2], bits, cost)
+
+
+def scatter_records(node: Any, halves: tuple, idx: Any) -> None:
+    """Write the records ``halves`` (``pack_nodes``) of nodes ``idx``: both halves in
+    one kernel (two plain scatters into one array are two launches)."""
+    a, b = halves
+    writes = [(node, a, 2 * idx), (node, b, 2 * idx + 1)]
+    scatter_group(writes, idx != 0xFFFFFFFF, label="trbvh_node_records")
+
+
+def cost_index(idx: Any) -> Any:
+    """Float index of the cost of nodes ``idx`` in a record array."""
+    return NODE_FLOATS * idx + _COST
+
+
+def count_of(m: ModuleType, node: Any, idx: Any, active: Any = True) -> Any:
+    return dr.reinterpret_array(
+        m.UInt32, dr.gather(m.Float, node, NODE_FLOATS * idx + _COUNT, active)
+    )
+
+
 @dataclass
 class WorkTree:
     m: ModuleType
     n: int  # number of leaves (references)
     child: Any  # UInt32, 2*(n-1)
-    lo: list  # 3 x Float, 2n-1
-    hi: list
-    count: Any  # UInt32, 2n-1
-    cost: Any  # Float, 2n-1
+    node: Any  # Float, NODE_FLOATS*(2n-1): the node records (module docstring)
     _opaque: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def read(self, idx: Any, active: Any = True) -> tuple:
+        """(lo, hi, count, cost) of nodes ``idx``."""
+        return read_nodes(self.m, self.node, idx, active)
+
+    def cost(self, idx: Any, active: Any = True) -> Any:
+        return dr.gather(self.m.Float, self.node, cost_index(idx), active)
+
+    def count(self, idx: Any, active: Any = True) -> Any:
+        return count_of(self.m, self.node, idx, active)
+
+    def fields(self) -> tuple:
+        """(lo, hi, count, cost) of every node, as separate arrays (copies; for tests
+        and reports, not for kernels: see the module docstring)."""
+        return self.read(dr.arange(self.m.UInt32, 2 * self.n - 1))
 
     @property
     def n_internal(self) -> int:
@@ -51,7 +110,7 @@ class WorkTree:
         return self._opaque[value]
 
     def evaluate(self) -> None:
-        dr.eval(self.child, *self.lo, *self.hi, self.count, self.cost)
+        dr.eval(self.child, self.node)
 
 
 def leaf_cost(a: Any, count: Any, ct: float, max_leaf: int) -> Any:
@@ -63,7 +122,7 @@ def leaf_cost(a: Any, count: Any, ct: float, max_leaf: int) -> Any:
 
 def area(lo: list, hi: list) -> Any:
     """Surface area of boxes given as component lists (zero for an empty/point box)."""
-    dx, dy, dz = (dr.maximum(hi[k] - lo[k], 0.0) for k in range(3))
+    dx, dy, dz = (fmax(hi[k] - lo[k], 0.0) for k in range(3))
     return 2.0 * (dx * dy + dy * dz + dz * dx)
 
 
@@ -95,7 +154,7 @@ def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
         kids = children_of(tree, frontier)
         go = kids < tree.opaque(ni)
         if min_count > 0:
-            go &= dr.gather(m.UInt32, tree.count, kids) >= tree.opaque(min_count)
+            go &= tree.count(kids) >= tree.opaque(min_count)
         keep = dr.compress(go)
         if len(keep) == 0:
             break

@@ -274,9 +274,9 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     ctx = (cfg, B._Timer(), None, nf)
     report = {"decisions": []}
     tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, report)
-    kept = np.asarray(tree.cost).copy()
+    kept = np.asarray(tree.fields()[3]).copy()
     fit(tree, cfg.cost_model())
-    np.testing.assert_allclose(kept, np.asarray(tree.cost), rtol=1e-5)
+    np.testing.assert_allclose(kept, np.asarray(tree.fields()[3]), rtol=1e-5)
     assert report["rounds_run"] == 3
 
 
@@ -293,7 +293,7 @@ def test_round_plan_is_each_level_filtered_by_leaf_count() -> None:
     lo, hi = B.triangle_boxes(m, p, i, nf)
     ctx = (BuildConfig(), B._Timer(), None, nf)
     tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, {"decisions": []}, last=1)
-    count = np.asarray(tree.count)
+    count = np.asarray(tree.fields()[2])
     full = [np.asarray(level) for level in depth_levels(tree)]
     for gamma in (7, 14, 28, 3000, 3001):
         want = [lv[count[lv] >= gamma] for lv in full]
