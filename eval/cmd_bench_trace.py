@@ -17,6 +17,10 @@ triangle tests and loop trips, SIMD efficiency = mean loop iterations per ray / 
 iterations per 16-lane packet (1.0 when all rays of a packet need the same number of
 trips), and which loop the closest-hit query took (``traverse.use_persistent``: plain or
 persistent lanes); per any-hit ray the mean node fetches and triangle tests.
+
+A second table (wide BVHs) bounds what any traversal that fetches node data per lane
+could reach at these counts: the 64-bit gathers per ray times the cost of one lane gather
+from a cache-resident table, measured in the same run (``gather_ns``, ``add_bounds``).
 """
 
 from __future__ import annotations
@@ -217,6 +221,87 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
     return rows
 
 
+def gather_ns(repeat: int = 3) -> float:
+    """Wall time per lane of one 64-bit ``dr.gather`` from a cache-resident table (24 KB),
+    with the thread count of the run: a dependent chain of 20 node fetches of 12 gathers
+    each over 1M lanes, best of ``repeat``. The cheapest a gather gets on this machine, so
+    the bound of ``bound_rows`` is optimistic."""
+    import drjit as dr
+
+    m = _llvm()
+    nodes, lanes, steps = 256, 1 << 20, 20
+    rng = np.random.default_rng(0)
+    table = m.UInt64(rng.integers(0, 2**60, 12 * nodes, dtype=np.uint64))
+    start = m.UInt32(rng.integers(0, nodes, lanes).astype(np.uint32))
+    dr.eval(table, start)
+    best = np.inf
+    for _ in range(max(1, repeat)):
+        idx, acc = start, dr.zeros(m.UInt64, lanes)
+        for _ in range(steps):
+            for q in range(12):
+                acc += dr.gather(m.UInt64, table, 12 * idx + q)
+            idx = m.UInt32((acc >> 7) % nodes)  # the next fetch depends on this one
+        _sync()
+        t0 = time.perf_counter()
+        dr.eval(acc)
+        _sync()
+        best = min(best, time.perf_counter() - t0)
+    return 1e9 * best / (lanes * steps * 12)
+
+
+def _llvm():
+    import drjit.llvm as m
+
+    return m
+
+
+def add_bounds(rows: list[dict], ns: float, width: int) -> None:
+    """Add to each row the Mrays/s that the per-lane gathers alone would allow (``ns``
+    per lane gather, no arithmetic, no stack): a node visit of a ``width``-wide BVH reads
+    3*width 64-bit words of child planes (each axis's near and far planes) and width/2 of
+    child references, a triangle test 5 words. Where this bound is below half of
+    Mitsuba's rays/s, the 0.5x target is out of reach for a traversal that fetches node
+    data per lane, at these node and triangle counts."""
+    per_node, per_tri = 3 * width + width // 2, 5
+    for r in rows:
+        if "nodes" not in r:
+            continue
+        g_c = r["nodes"] * per_node + r["tris"] * per_tri
+        g_a = r["any_nodes"] * per_node + r["any_tris"] * per_tri
+        b_c, b_a = 1e3 / (g_c * ns), 1e3 / max(g_a * ns, 1e-9)
+        r |= {"gather_ns": ns, "gathers_c": g_c, "gathers_a": g_a, "bound_c": b_c,
+              "bound_a": b_a, "bound_ratio_c": b_c / r["mrays_mi_c"],
+              "bound_ratio_a": b_a / r["mrays_mi_a"]}  # fmt: skip
+
+
+def bound_table(rows: list[dict]) -> str:
+    """The gather bound of ``add_bounds`` as a Markdown table."""
+    bounds = [r for r in rows if "bound_c" in r]
+    if not bounds:
+        return ""
+    ns = bounds[0]["gather_ns"]
+    head = (
+        "| scene | rays | closest: gathers/ray | gather-bound Mrays/s | bound / Mitsuba "
+        "| any hit: gathers/ray | gather-bound Mrays/s | bound / Mitsuba |"
+    )
+    lines = [head, "|---|---|" + "---:|" * 6]
+    for b in bounds:
+        lines.append(
+            f"| {b['scene']} | {b['set']} | {b['gathers_c']:.0f} | {b['bound_c']:.1f} "
+            f"| {b['bound_ratio_c']:.2f} | {b['gathers_a']:.0f} | {b['bound_a']:.1f} "
+            f"| {b['bound_ratio_a']:.2f} |"
+        )
+    low = sum(b["bound_ratio_c"] < 0.5 for b in bounds) + sum(
+        b["bound_ratio_a"] < 0.5 for b in bounds
+    )
+    lines.append(
+        f"\n{ns:.3f} ns per lane gather (cache-resident, measured in this run); bound / "
+        f"Mitsuba below 0.5 on {low} of {2 * len(bounds)} rows: there the 0.5x target is "
+        "out of reach for per-lane node fetches whatever the arithmetic costs"
+    )
+    return "\n".join(lines)
+
+
 def table(rows: list[dict]) -> str:
     head = (
         "| scene | rays | closest ours Mrays/s | Mitsuba | ratio | any-hit ours | Mitsuba "
@@ -256,9 +341,14 @@ def run(args: argparse.Namespace) -> int:
     if width not in (0, 2, 4, 8, 16):
         raise ValueError(f"--width must be 0 (binary), 2, 4, 8 or 16, got {width}")
     rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width)
+    if width:
+        add_bounds(rows, gather_ns(args.repeat), width)
     if args.json:
         print(json.dumps(rows))
     else:
         print(table(rows))
         print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}")
+        if width:
+            print()
+            print(bound_table(rows))
     return 0

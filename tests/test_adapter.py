@@ -315,9 +315,14 @@ def test_bench_trace_cli_rows(capsys):
         assert r["persistent"] is False  # a 36-triangle tree: the plain loop
         # any hit stops at its first hit: on average less work than the closest hit
         assert 0 < r["any_nodes"] <= r["nodes"] and r["any_tris"] <= r["tris"]
-    from trbvh.eval.cmd_bench_trace import table
+        # the gather bound: 14 words per 4-wide node visit, 5 per triangle test
+        assert r["gathers_c"] == pytest.approx(14 * r["nodes"] + 5 * r["tris"])
+        assert r["bound_c"] == pytest.approx(1e3 / (r["gathers_c"] * r["gather_ns"]))
+        assert r["bound_ratio_a"] == pytest.approx(r["bound_a"] / r["mrays_mi_a"])
+    from trbvh.eval.cmd_bench_trace import bound_table, table
 
     assert "| plain |" in table(rows)
+    assert bound_table(rows).count("| cornell-box |") == 3
 
 
 def test_bench_levers_cli(capsys):
