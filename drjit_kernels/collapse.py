@@ -123,22 +123,28 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
 def _descend(tree: WorkTree, nodes: Any, first: Any, leaf_of_prim: Any, slot_of_prim: Any) -> None:
     """Give every primitive the id of the leaf whose collapsed subtree holds it and a slot
     of that leaf's range: ``nodes[j]`` = the subtree root (tree node) of leaf ``j``,
-    ``first`` = each leaf's first slot. A left child's primitives take the first
-    ``count(left)`` slots of its parent's, the right child's the rest."""
-    m, ni = tree.m, tree.opaque(tree.n_internal)
-    ids, off = dr.arange(m.UInt32, dr.width(nodes)), first
-    while len(nodes) > 0:
-        prim = nodes >= ni
-        dr.scatter(leaf_of_prim, ids, nodes - ni, prim)
-        dr.scatter(slot_of_prim, off, nodes - ni, prim)
-        dr.eval(leaf_of_prim, slot_of_prim)
-        inner = dr.compress(~prim)
-        if len(inner) == 0:
-            break
-        nodes, ids, off = (dr.gather(m.UInt32, a, inner) for a in (nodes, ids, off))
-        k = dr.arange(m.UInt32, 2 * len(nodes))
-        left = dr.gather(m.UInt32, tree.child, 2 * dr.gather(m.UInt32, nodes, k // 2))
-        skip = dr.select((k & 1) == 1, tree.count(left), 0)
-        nodes, ids = children_of(tree, nodes), dr.gather(m.UInt32, ids, k // 2)
-        off = dr.gather(m.UInt32, off, k // 2) + skip
-        dr.eval(nodes, ids, off)
+    ``first`` = each leaf's first slot. Slots follow the subtree's left-to-right order:
+    one lane per slot descends from its leaf's root to the slot's primitive by the
+    subtree counts (left where the rank is below the left child's count), so the whole
+    mapping is one kernel, where a top-down pass over the subtrees' levels took a
+    compress (a sync) per level."""
+    m, n, ni = tree.m, tree.n, tree.opaque(tree.n_internal)
+    # The leaf of each slot: a 1 at each leaf's first slot, summed (every leaf has >= 1).
+    starts = dr.zeros(m.UInt32, n)
+    dr.scatter(starts, 1, first)
+    leaf = dr.cumsum(starts) - 1
+    slot = dr.arange(m.UInt32, n)
+    node = dr.gather(m.UInt32, nodes, leaf)
+    rank = slot - dr.gather(m.UInt32, first, leaf)
+
+    def body(node: Any, rank: Any) -> tuple:
+        left = dr.gather(m.UInt32, tree.child, 2 * node)
+        right = dr.gather(m.UInt32, tree.child, 2 * node + 1)
+        n_left = tree.count(left)
+        on_left = rank < n_left
+        return dr.select(on_left, left, right), dr.select(on_left, rank, rank - n_left)
+
+    node, _ = dr.while_loop((node, rank), lambda node, rank: node < ni, body)
+    dr.scatter(leaf_of_prim, leaf, node - ni)
+    dr.scatter(slot_of_prim, slot, node - ni)
+    dr.eval(leaf_of_prim, slot_of_prim)
