@@ -133,6 +133,7 @@ def _descend(tree: WorkTree, nodes: Any, first: Any, leaf_of_prim: Any, slot_of_
     starts = dr.zeros(m.UInt32, n)
     dr.scatter(starts, 1, first)
     leaf = dr.cumsum(starts) - 1
+    del starts  # the loop below holds three slot-sized arrays; this would be a fourth
     slot = dr.arange(m.UInt32, n)
     node = dr.gather(m.UInt32, nodes, leaf)
     rank = slot - dr.gather(m.UInt32, first, leaf)

@@ -152,25 +152,25 @@ def _union(leaf_data: list, s: Any) -> tuple[list, list, Any]:
     return lo, hi, count
 
 
-def _write_targets(n: int, internal: list) -> tuple[list, list]:
-    """Which tree array each write-back value goes to (0: ``child``, 1: the node records)
-    and at which index, in the order ``_rebuild`` produces them: per internal node its
-    two children, then its record as two 4-float halves, except the treelet root, which
-    keeps its box and count and gets only its cost. The indices depend only on the
-    treelet's internal nodes, not on the new topology, so they stay outside the
-    write-back's ``if`` (its outputs would be one array each)."""
-    targets, index = [], []
+def _write_plan(n: int) -> list:
+    """Where each write-back value goes, in the order ``_rebuild`` produces them: (tree
+    array, treelet internal node j, offset), the array 0 = ``child`` (index 2 * node +
+    offset: the node's two children) or 1 = the node records (index NODE_FLOATS * node +
+    offset: the whole record). The treelet root keeps its box and count; its cost is the
+    refreshed root cost ``_scatter`` writes for every treelet. The indices are made in
+    the scatter's kernel from the n - 1 internal node ids: as evaluated outputs of the
+    DP kernel, one per value, they took ~40 B/triangle at the widest level."""
+    plan = []
     for j in range(n - 1):
-        node = internal[j]
-        fields = range(NODE_FLOATS) if j > 0 else [NODE_FLOATS - 1]
-        targets += [0, 0] + [1] * len(fields)
-        index += [2 * node, 2 * node + 1] + [NODE_FLOATS * node + k for k in fields]
-    return targets, index
+        plan += [(0, j, 0), (0, j, 1)]
+        if j > 0:
+            plan += [(1, j, k) for k in range(NODE_FLOATS)]
+    return plan
 
 
 def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> list:
     """The optimal topology, top-down from the root subset: the value of each write, in
-    ``_write_targets`` order."""
+    ``_write_plan`` order."""
     copt, leaf_data = dp
     size = 1 << n
     m = module_of(roots)
@@ -193,8 +193,6 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
             lo, hi, count = _union(leaf_data, s)
             bits = dr.reinterpret_array(m.Float, count)
             writes += [*lo, *hi, bits, copt_at[s]]
-        else:  # the treelet root keeps its box and count, only its cost changes
-            writes.append(copt_at[s])
     return writes
 
 
@@ -208,8 +206,7 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
     best = dp[0][(1 << n) - 1]
     rewrite = best < fresh
     root_cost = dr.select(rewrite, best, fresh)
-    targets, index = _write_targets(n, internal)
-    types = [m.UInt32 if t == 0 else m.Float for t in targets]
+    types = [m.UInt32 if t == 0 else m.Float for t, _, _ in _write_plan(n)]
 
     # The write-back runs in a symbolic ``if`` on ``rewrite``: packets with no improved
     # treelet skip it (most of them in later rounds), and its local arrays are real
@@ -222,8 +219,8 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
         return tuple(dr.zeros(t, dr.width(roots)) for t in types)
 
     values = list(dr.if_stmt((rewrite,), rewrite, rebuild, keep, label="trbvh_treelet_write"))
-    dr.eval(values, index, rewrite, root_cost)
-    return targets, values, index, rewrite, root_cost
+    dr.eval(values, internal, rewrite, root_cost)
+    return values, internal, rewrite, root_cost
 
 
 # Scatters stay outside the frozen function: inside it, the recording holds references
@@ -233,10 +230,11 @@ def _scatter(arrays: list, roots: Any, out: tuple, tally: Any, everyone: Any) ->
     # One kernel for the ~60 writes of the rewritten treelets, every root's refreshed
     # cost and the count of rewritten treelets (a dr.count per level was two more
     # launches): 4,326 -> 2,909 launches per conference build.
-    targets, values, index, rewrite, root_cost = out
-    writes = [
-        (arrays[t], v, i, None, rewrite) for t, v, i in zip(targets, values, index, strict=True)
-    ]
+    values, internal, rewrite, root_cost = out
+    writes = []
+    for (t, j, off), v in zip(_write_plan(len(internal) + 1), values, strict=True):
+        index = (2 if t == 0 else NODE_FLOATS) * internal[j] + off
+        writes.append((arrays[t], v, index, None, rewrite))
     writes.append((arrays[1], root_cost, cost_index(roots)))
     writes.append((tally, 1, 0, dr.ReduceOp.Add, rewrite))
     scatter_group(writes, everyone, label="trbvh_treelet_scatter")
