@@ -3,15 +3,16 @@
 One index space for all nodes (see ``radix_tree``): internal nodes ``0 .. n-2``, leaf of
 sorted primitive ``j`` at ``(n-1) + j``. Per node one 32-byte record in ``node`` (8
 floats: box ``lo`` xyz, ``hi`` xyz, reference count as UInt32 bits, SAH cost), read and
-written as two 4-float packets (``read_nodes`` / ``write_nodes``); per internal node its
+written as two 4-float packets (``read_nodes`` / ``scatter_records``); per internal node its
 two children, interleaved in ``child`` (``child[2i]`` left, ``child[2i+1]`` right).
 
 Why records and not one array per field: the builder's kernels visit nodes scattered
 over the whole tree (a treelet's 13 nodes, a node's two children), and with eight
 separate arrays every node visit touched eight cache lines instead of one. Dr.Jit turns
-a gather of a 4-float array into packet loads: 8 dependent node reads over a 22 MB
-table ran in 86-106 ns per lane against 343-452 as 8 field gathers (measured on this
-machine, docs/platform-findings.md).
+a gather of a 4-float array into packet loads: 13 dependent reads of 8-float nodes over
+a 22 MB table ran in 86-106 ns per lane against 343-452 as 8 field gathers (measured on
+this machine, docs/platform-findings.md). The count travels as float bits: it is only
+ever moved (gathers, selects, scatters), never computed on as a float.
 """
 
 from __future__ import annotations
@@ -48,8 +49,8 @@ def read_nodes(m: ModuleType, node: Any, idx: Any, active: Any = True) -> tuple:
 
 
 def pack_nodes(m: ModuleType, lo: list, hi: list, count: Any, cost: Any) -> tuple:
-    """The two 4-float halves of the records (lo, hi, count, cost), for ``write_nodes``
-    or for a caller's own grouped scatters (at ``2 * idx`` and ``2 * idx + 1``)."""
+    """The two 4-float halves of the records (lo, hi, count, cost), for
+    ``scatter_records`` (at ``2 * idx`` and ``2 * idx + 1``)."""
     bits = dr.reinterpret_array(m.Float, m.UInt32(count))
     return m.Array4f(lo[0], lo[1], lo[2], hi[0]), m.Array4f(hi[1], hi[2], bits, cost)
 

@@ -280,6 +280,39 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     assert report["rounds_run"] == 3
 
 
+def test_node_records_round_trip_every_field() -> None:
+    """A record written with ``pack_nodes``/``scatter_records`` reads back bit for bit,
+    counts included: they travel as float bits, and small counts are denormal patterns
+    (1 = the smallest denormal), large ones NaN patterns, neither of which may be
+    flushed or canonicalised on the way."""
+    import drjit.llvm as m
+    from trbvh.drjit_kernels.work_tree import (
+        NODE_FLOATS,
+        pack_nodes,
+        read_nodes,
+        scatter_records,
+    )
+
+    rng = np.random.default_rng(5)
+    n = 1000
+    lo = rng.normal(size=(3, n)).astype(np.float32)
+    hi = (lo + rng.random((3, n))).astype(np.float32)
+    count = np.concatenate([[0, 1, 2, 7, 0x7FC00000, 0xFFFFFFFF], rng.integers(0, 2**32, n - 6)])
+    count = count.astype(np.uint32)
+    cost = rng.random(n).astype(np.float32)
+    order = rng.permutation(n).astype(np.uint32)  # scattered, not in slot order
+    rec = dr.zeros(m.Float, NODE_FLOATS * n)
+    halves = pack_nodes(m, [m.Float(x) for x in lo], [m.Float(x) for x in hi], m.UInt32(count),
+                        m.Float(cost))  # fmt: skip
+    scatter_records(rec, halves, m.UInt32(order))
+    got_lo, got_hi, got_count, got_cost = read_nodes(m, rec, m.UInt32(order))
+    for k in range(3):
+        assert np.array_equal(np.asarray(got_lo[k]), lo[k])
+        assert np.array_equal(np.asarray(got_hi[k]), hi[k])
+    assert np.array_equal(np.asarray(got_count), count)
+    assert np.array_equal(np.asarray(got_cost), cost)
+
+
 def test_round_plan_is_each_level_filtered_by_leaf_count() -> None:
     """The round plan descends only through nodes with >= gamma leaves: its lists must be
     the full depth levels filtered by that count, level for level and in order."""
