@@ -297,7 +297,7 @@ def bound_table(rows: list[dict]) -> str:
     lines.append(
         f"\n{ns:.3f} ns per lane gather (cache-resident, measured in this run); bound / "
         f"Mitsuba below 0.5 on {low} of {2 * len(bounds)} rows: there the 0.5x target is "
-        "out of reach for per-lane node fetches whatever the arithmetic costs"
+        "out of reach for per-lane node fetches at these node and triangle counts"
     )
     return "\n".join(lines)
 
