@@ -37,6 +37,7 @@ from .work_tree import (
     CostModel,
     WorkTree,
     area,
+    area_scale_for,
     depth_levels,
     pack_nodes,
     scatter_records,
@@ -225,10 +226,12 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
     nlo = [node_array(lo[k], 0.0) for k in range(3)]
     nhi = [node_array(hi[k], 0.0) for k in range(3)]
     count = node_array(dr.full(m.UInt32, 1, nf), 0)
-    cost = cfg.ct * area(nlo, nhi)
+    # The unit of all areas and costs, from the centroid bounds (see work_tree.area).
+    scale = dr.opaque(m.Float, area_scale_for(max(h - l for l, h in zip(clo, chi, strict=True))))
+    cost = cfg.ct * area(nlo, nhi, scale)
     records = dr.empty(m.Float, NODE_FLOATS * (2 * nf - 1))  # every record written here
     scatter_records(records, pack_nodes(m, nlo, nhi, count, cost), node)
-    tree = WorkTree(m, nf, child, records)
+    tree = WorkTree(m, nf, child, records, scale)
     tree.evaluate()
     return tree, perm
 
@@ -303,7 +306,7 @@ def root_sah(tree: WorkTree) -> float:
     """C(root) / A(root): the SAH of the tree as collapse will lay it out."""
     m = tree.m
     lo, hi, _, cost = tree.read(m.UInt32(0))
-    a = float(area(lo, hi)[0])
+    a = float(area(lo, hi, tree.area_scale)[0])
     c = float(cost[0])
     return c / a if a > 0 else c
 

@@ -24,7 +24,7 @@ def leaf_choice(tree: WorkTree, cm: CostModel) -> Any:
     m, ni = tree.m, tree.n_internal
     i = dr.arange(m.UInt32, ni)
     lo, hi, count, _ = tree.read(i)
-    a = area(lo, hi)
+    a = area(lo, hi, tree.area_scale)
     c0 = dr.gather(m.UInt32, tree.child, 2 * i)
     c1 = dr.gather(m.UInt32, tree.child, 2 * i + 1)
     inner = cm.ci * a + tree.cost(c0) + tree.cost(c1)

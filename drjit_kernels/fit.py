@@ -26,8 +26,9 @@ from .work_tree import (
 
 def _refit_values(arrays: tuple, nodes: Any, model: tuple) -> tuple:
     """The records (two 4-float halves, ``work_tree.pack_nodes``) of internal ``nodes``
-    from their children (pure). ``arrays`` = (child, node records) of the tree."""
-    child, rec = arrays
+    from their children (pure). ``arrays`` = (child, node records, area scale) of the
+    tree."""
+    child, rec, scale = arrays
     ci, ct, max_leaf = model
     m = module_of(nodes)
     lo0, hi0, n0, cost0 = read_nodes(m, rec, dr.gather(m.UInt32, child, 2 * nodes))
@@ -35,7 +36,7 @@ def _refit_values(arrays: tuple, nodes: Any, model: tuple) -> tuple:
     lo = [fmin(a, b) for a, b in zip(lo0, lo1, strict=True)]
     hi = [fmax(a, b) for a, b in zip(hi0, hi1, strict=True)]
     count = n0 + n1
-    a = area(lo, hi)
+    a = area(lo, hi, scale)
     cost = fmin(ci * a + cost0 + cost1, leaf_cost(a, count, ct, max_leaf))
     halves = pack_nodes(m, lo, hi, count, cost)
     dr.eval(halves)
@@ -49,7 +50,8 @@ _refit_frozen = dr.freeze(_refit_values, warn_after=1000)
 def fit_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) -> None:
     """Refit the internal ``nodes`` (no two in one ancestor chain) from their children."""
     fn = _refit_frozen if freeze else _refit_values
-    halves = fn((tree.child, tree.node), nodes, (cm.ci, cm.ct, cm.max_leaf))
+    arrays = (tree.child, tree.node, tree.area_scale)
+    halves = fn(arrays, nodes, (cm.ci, cm.ct, cm.max_leaf))
     # Scatter outside the frozen function and after evaluating the values: pending
     # reads of the tree would otherwise force a copy of the target array.
     scatter_records(tree.node, halves, nodes)
@@ -59,14 +61,14 @@ def fit_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) ->
 def recost_expr(arrays: tuple, nodes: Any, model: tuple) -> Any:
     """C(n) of internal ``nodes`` from their own box and count and their children's costs
     (unevaluated: the treelet DP computes its roots' costs with it in its own kernel).
-    ``arrays`` = (child, node records) of the tree."""
-    child, rec = arrays
+    ``arrays`` = (child, node records, area scale) of the tree."""
+    child, rec, scale = arrays
     ci, ct, max_leaf = model
     m = module_of(nodes)
     lo, hi, count, _ = read_nodes(m, rec, nodes)
     c0 = dr.gather(m.UInt32, child, 2 * nodes)
     c1 = dr.gather(m.UInt32, child, 2 * nodes + 1)
-    a = area(lo, hi)
+    a = area(lo, hi, scale)
     cost0, cost1 = (dr.gather(m.Float, rec, cost_index(c)) for c in (c0, c1))
     return fmin(ci * a + cost0 + cost1, leaf_cost(a, count, ct, max_leaf))
 
@@ -84,7 +86,7 @@ def recost_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True)
     """Refresh only C(n) of ``nodes``: during treelet rounds a node's box and count never
     change (restructuring below it keeps its set of triangles), its children's costs do."""
     fn = _recost_frozen if freeze else _recost_values
-    cost = fn((tree.child, tree.node), nodes, (cm.ci, cm.ct, cm.max_leaf))
+    cost = fn((tree.child, tree.node, tree.area_scale), nodes, (cm.ci, cm.ct, cm.max_leaf))
     dr.scatter(tree.node, cost, cost_index(nodes))
     dr.eval(tree.node)
 

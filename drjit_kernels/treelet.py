@@ -134,7 +134,8 @@ def form_treelets(tree: WorkTree, roots: Any, n: int) -> tuple[TreeletLeaves, li
 
     def node_area(x: Any) -> Any:
         lo, hi, _, _ = tree.read(x)
-        return dr.select(x < ni, area(lo, hi), -1.0)  # tree leaves cannot be expanded
+        # tree leaves cannot be expanded
+        return dr.select(x < ni, area(lo, hi, tree.area_scale), -1.0)
 
     def children(x: Any) -> tuple[Any, Any]:
         ok = x < ni
@@ -207,9 +208,10 @@ def _lane_leaves(leaves: TreeletLeaves, g: Any) -> list:
     return out
 
 
-def subset_tables(leaves: TreeletLeaves, cm: CostModel) -> SubsetTables:
-    """Area, count and leaf cost of every subset; each of the 32 lanes of a group
-    computes subsets ``l, l+32, ...`` (paper: 4 per thread for n = 7)."""
+def subset_tables(leaves: TreeletLeaves, cm: CostModel, scale: Any) -> SubsetTables:
+    """Area (in units of the tree's area ``scale``), count and leaf cost of every subset;
+    each of the 32 lanes of a group computes subsets ``l, l+32, ...`` (paper: 4 per
+    thread for n = 7)."""
     m, n, t = leaves.m, leaves.n, leaves.groups
     size = 1 << n
     lane = dr.arange(m.UInt32, t * GROUP)
@@ -222,7 +224,7 @@ def subset_tables(leaves: TreeletLeaves, cm: CostModel) -> SubsetTables:
         s = l + r * GROUP
         ok = (s < size) & (s != 0)
         lo, hi, count = _subset_box(leaves, s, lane_leaves)
-        a = area(lo, hi)
+        a = area(lo, hi, scale)
         single = dr.popcnt(s) == 1
         own = dr.gather(m.Float, leaves.cost, g * MAX_LEAVES + dr.tzcnt(s), ok & single)
         lc = dr.select(single, own, leaf_cost(a, count, cm.ct, cm.max_leaf))
@@ -349,8 +351,8 @@ def reassemble(
     return rewrite
 
 
-def _warp_dp(leaves: TreeletLeaves, cm: CostModel) -> tuple[Any, Any]:
-    tab = subset_tables(leaves, cm)
+def _warp_dp(leaves: TreeletLeaves, cm: CostModel, scale: Any) -> tuple[Any, Any]:
+    tab = subset_tables(leaves, cm, scale)
     optimise(leaves, tab, cm)
     m, size = leaves.m, 1 << leaves.n
     g = dr.arange(m.UInt32, leaves.groups)
@@ -366,7 +368,7 @@ def restructure(tree: WorkTree, roots: Any, n: int, cm: CostModel, tally: Any) -
     """Restructure the treelets of ``roots`` (disjoint, 32 lanes each), adding how many
     were rewritten to ``tally`` (a 1-element UInt32)."""
     leaves, internal = form_treelets(tree, roots, n)
-    lookup, root_cost = _warp_dp(leaves, cm)
+    lookup, root_cost = _warp_dp(leaves, cm, tree.area_scale)
     rewritten = reassemble(tree, roots, internal, leaves, lookup, root_cost)
     dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, rewritten, mode=dr.ReduceMode.Local)
 
@@ -412,5 +414,5 @@ def optimal_treelet_costs(
         from .treelet_lane import lane_root_costs
 
         return np.asarray(lane_root_costs(leaves, cm))
-    _, root_cost = _warp_dp(leaves, cm)
+    _, root_cost = _warp_dp(leaves, cm, 1.0)
     return np.asarray(root_cost)

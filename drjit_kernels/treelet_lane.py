@@ -34,11 +34,11 @@ from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
 
 def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, list]:
     """Expand the largest-area treelet leaf until there are n leaves (as treelet.py)."""
-    child, rec = arrays
+    child, rec, scale = arrays
 
     def node_area(x: Any) -> Any:
         lo, hi, _, _ = read_nodes(m, rec, x)
-        return dr.select(x < ni, area(lo, hi), -1.0)
+        return dr.select(x < ni, area(lo, hi, scale), -1.0)
 
     def children(x: Any) -> tuple[Any, Any]:
         ok = x < ni
@@ -67,13 +67,14 @@ def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, lis
     return leaves, internal
 
 
-def _dp(leaf_data: list, n: int, model: tuple) -> tuple[list, list]:
+def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list]:
     """c_opt of every subset, in registers. Only the minimum over the partitions is kept
     here (add + min per partition): tracking the arg-min too (a compare and a select per
     partition, and 120 more live registers to the write-back) made the DP kernel
     measurably slower; the write-back finds the partitions of the <= n - 1 subsets it
     visits again (``_best_partition``), with the same sums and tie-breaking.
-    ``leaf_data``: (lo, hi, count, cost) of each treelet leaf."""
+    ``leaf_data``: (lo, hi, count, cost) of each treelet leaf; ``scale``: the tree's
+    area scale."""
     ci, ct, max_leaf = model
     size = 1 << n
     lo, hi, count, copt = [None] * size, [None] * size, [None] * size, [None] * size
@@ -91,7 +92,7 @@ def _dp(leaf_data: list, n: int, model: tuple) -> tuple[list, list]:
         for p in partitions(s):
             c = copt[p] + copt[s ^ p]
             best = c if best is None else fmin(c, best)
-        a = area(lo[s], hi[s])
+        a = area(lo[s], hi[s], scale)
         copt[s] = fmin(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
     return copt, [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
 
@@ -199,7 +200,7 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
 def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) -> Any:
     m = module_of(roots)
     leaves, internal = _form(m, arrays, roots, n, ni)
-    dp = _dp([read_nodes(m, arrays[1], x) for x in leaves], n, model)
+    dp = _dp([read_nodes(m, arrays[1], x) for x in leaves], n, model, arrays[2])
     # The root's cost, refreshed here from its children (a descendant treelet may have
     # been rewritten at a deeper level): the refit of the roots, in the DP's kernel.
     fresh = recost_expr(arrays, roots, model)
@@ -251,7 +252,7 @@ def restructure_lane(
     rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf). The
     roots' costs are refreshed from their children first, in the same kernel (the
     rounds' only refit: no other node's subtree changes)."""
-    arrays = [tree.child, tree.node]
+    arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
     out = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model)
     _scatter(arrays, roots, out, tally, roots < tree.opaque(2 * tree.n))
@@ -273,5 +274,5 @@ def lane_root_costs(leaves: Any, cm: Any) -> Any:
                 dr.gather(m.Float, leaves.cost, x),
             )
         )
-    copt, _ = _dp(data, n, (cm.ci, cm.ct, cm.max_leaf))
+    copt, _ = _dp(data, n, (cm.ci, cm.ct, cm.max_leaf), 1.0)
     return copt[(1 << n) - 1]

@@ -37,6 +37,7 @@ import drjit as dr
 import numpy as np
 
 from .layout import LEAF_BIT, Bvh
+from .work_tree import area_scale_for
 
 EMPTY = 0xFFFFFFFF  # an unused child slot
 COUNT_SHIFT = 27  # leaf refs: 4 bits of (count - 1) above 27 bits of first reference
@@ -75,8 +76,11 @@ class WideBvh:
         return b.reshape(-1, 6, self.width).transpose(0, 2, 1)
 
 
-def _area(boxes: np.ndarray) -> np.ndarray:
-    e = np.maximum(boxes[..., 3:] - boxes[..., :3], 0)
+def _area(boxes: np.ndarray, scale: np.float32) -> np.ndarray:
+    """Half the surface area of float32 boxes, extents multiplied by ``scale`` (a power of
+    two, ``work_tree.area_scale_for``): exact, so the greedy choices are those of the
+    unscaled areas, which overflow (all inf, ties) for scenes of ~1e19 and beyond."""
+    e = np.maximum(boxes[..., 3:] - boxes[..., :3], 0) * scale
     return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
 
 
@@ -92,6 +96,8 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     if len(lcount) and lcount.max() > MAX_LEAF:
         raise ValueError(f"a leaf has {lcount.max()} references; the wide layout allows {MAX_LEAF}")
     levels_ref, levels_box = [], []
+    ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
+    scale = np.float32(area_scale_for(float(ext)))
     if bvh.root & LEAF_BIT:  # tiny input: one wide node holding the single leaf
         refs = np.full((1, width), EMPTY, np.uint32)
         boxes = np.empty((1, width, 6), np.float32)
@@ -111,7 +117,7 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
             refs[:, :2], boxes[:, :2] = nc[frontier], nb[frontier]
             for s in range(2, width):
                 internal = (refs & LEAF_BIT) == 0  # EMPTY has the bit set
-                score = np.where(internal, _area(boxes), -1.0)
+                score = np.where(internal, _area(boxes, scale), -1.0)
                 j = np.argmax(score, 1)
                 ok = score[rows, j] >= 0
                 r, jo = rows[ok], j[ok]

@@ -17,6 +17,7 @@ ever moved (gathers, selects, scatters), never computed on as a float.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
@@ -80,6 +81,7 @@ class WorkTree:
     n: int  # number of leaves (references)
     child: Any  # UInt32, 2*(n-1)
     node: Any  # Float, NODE_FLOATS*(2n-1): the node records (module docstring)
+    area_scale: Any  # Float, 1 entry: the unit of every area and cost (see ``area``)
     _opaque: dict = field(default_factory=dict, repr=False, compare=False)
 
     def read(self, idx: Any, active: Any = True) -> tuple:
@@ -121,10 +123,23 @@ def leaf_cost(a: Any, count: Any, ct: float, max_leaf: int) -> Any:
     return dr.select(count <= max_leaf, ct * a * type(a)(count), dr.inf)
 
 
-def area(lo: list, hi: list) -> Any:
-    """Surface area of boxes given as component lists (zero for an empty/point box)."""
-    dx, dy, dz = (fmax(hi[k] - lo[k], 0.0) for k in range(3))
+def area(lo: list, hi: list, scale: Any) -> Any:
+    """Surface area of boxes given as component lists (zero for an empty/point box), with
+    every extent multiplied by ``scale`` first: a power of two near 1 / (scene extent)
+    (``area_scale_for``), so that areas and costs are neither denormal (flushed to zero by
+    Dr.Jit's worker threads) nor infinite for scenes of any size. Scaling every extent by a
+    power of two scales every area and SAH cost exactly by its square, so no decision of
+    the builder depends on it where nothing under- or overflows."""
+    dx, dy, dz = (fmax((hi[k] - lo[k]) * scale, 0.0) for k in range(3))
     return 2.0 * (dx * dy + dy * dz + dz * dx)
+
+
+def area_scale_for(extent: float) -> float:
+    """The power of two that brings ``extent`` (the scene's size) into [0.5, 1); 1 for a
+    flat, empty or non-finite extent."""
+    if not (extent > 0 and math.isfinite(extent)):
+        return 1.0
+    return 2.0 ** -math.frexp(extent)[1]
 
 
 def children_of(tree: WorkTree, nodes: Any) -> Any:

@@ -280,6 +280,53 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     assert report["rounds_run"] == 3
 
 
+@pytest.mark.parametrize("exponent", [-100, -66, 66, 100])
+def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int) -> None:
+    """Bug fixed: areas and SAH costs were float32 in world units, so at 2^66 (~7e19)
+    every area overflowed (SAH NaN, the whole mesh in one leaf of 3000 triangles, past
+    max_leaf) and at 2^-66 every area underflowed (SAH 0, a degenerate tree). Areas are now
+    taken in units of a power of two near the scene's size (``work_tree.area``), so a mesh
+    scaled by any power of two builds the same tree, its boxes scaled exactly."""
+    pos, idx = random_soup(3000, seed=13)
+    pos = np.asarray(pos, np.float32)
+    ref = build(pos, idx)
+    k = np.float32(2.0**exponent)
+    got = build(pos * k, idx)
+    for f in ("node_child", "leaf_first", "leaf_count", "ref_tri"):
+        assert np.array_equal(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))), f
+    assert np.array_equal(np.asarray(got.node_bounds), np.asarray(ref.node_bounds) * k)
+    assert got.report["sah"] == pytest.approx(ref.report["sah"], rel=1e-6)
+    assert int(np.asarray(got.leaf_count).max()) <= BuildConfig().max_leaf
+    # The 4-wide collapse's greedy largest-area choices too (numpy float32 areas).
+    from trbvh.drjit_kernels.wide import collapse as wide_collapse
+
+    w_ref, w_got = wide_collapse(ref, 4), wide_collapse(got, 4)
+    assert np.array_equal(np.asarray(w_got.node_child), np.asarray(w_ref.node_child))
+
+
+def test_fmin_fmax_match_numpy_and_drjit() -> None:
+    """``backend.fmin``/``fmax`` (compare + select, the builder's min/max) give numpy's
+    minimum/maximum on non-NaN floats, infinities and signed zeros included (a +-0 tie may
+    return either zero), and Dr.Jit's ``minimum``/``maximum`` also on denormals: kernels
+    of more than a few packets run on Dr.Jit's worker threads, which flush denormals (x + x
+    of 1e-45 is 0 there, 3e-45 in a 7-lane kernel), both forms alike."""
+    import drjit as dr
+    from drjit.llvm import Float
+    from trbvh.drjit_kernels.backend import fmax, fmin
+
+    rng = np.random.default_rng(9)
+    special = np.array([0.0, -0.0, np.inf, -np.inf, 1e-30, -1e38, 3.0], np.float32)
+    a = np.concatenate([special, rng.normal(size=500).astype(np.float32)])
+    b = np.concatenate([special[::-1], rng.normal(size=500).astype(np.float32)])
+    assert np.array_equal(np.asarray(fmin(Float(a), Float(b))), np.minimum(a, b))
+    assert np.array_equal(np.asarray(fmax(Float(a), Float(b))), np.maximum(a, b))
+    tiny = np.tile(np.array([1e-45, -1e-45, 1e-40, 0.0, np.inf, -np.inf], np.float32), 100)
+    other = np.roll(tiny, 1)
+    x, y = Float(tiny), Float(other)
+    assert np.array_equal(np.asarray(fmin(x, y)), np.asarray(dr.minimum(x, y)))
+    assert np.array_equal(np.asarray(fmax(x, y)), np.asarray(dr.maximum(x, y)))
+
+
 def test_node_records_round_trip_every_field() -> None:
     """A record written with ``pack_nodes``/``scatter_records`` reads back bit for bit,
     counts included: they travel as float bits, and small counts are denormal patterns
