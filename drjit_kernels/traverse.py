@@ -138,9 +138,12 @@ def _smax(a, b):
 
 
 class _Ray:
-    """Per-ray constants: box-test reciprocals and the watertight shear/permutation."""
+    """Per-ray constants: box-test reciprocals and the watertight shear/permutation;
+    ``scale``: the power of two the triangle test multiplies coordinates by
+    (``coord_scale``)."""
 
-    def __init__(self, T: _Types, o, d, tmin, state: tuple | None = None) -> None:
+    def __init__(self, T: _Types, o, d, tmin, state: tuple | None = None, scale: float = 1.0):
+        self.scale = scale
         if state is not None:
             self._from_state(state)
             return
@@ -211,9 +214,12 @@ def _triangle(T: _Types, verts, ray: _Ray, ref, tmax, active):
 def _woop(T: _Types, ray: _Ray, q, tmax, active):
     """The watertight test proper, on vertices ``q[j]`` already permuted to (kx, ky, kz)."""
     p = []
+    s = ray.scale
     for j in range(3):
-        z = q[j][2] - ray.ok[2]
-        p.append((q[j][0] - ray.ok[0] - ray.shear_x * z, q[j][1] - ray.ok[1] - ray.shear_y * z, z))
+        x, y, z = (q[j][i] - ray.ok[i] for i in range(3))
+        if s != 1.0:  # exact (a power of two): keeps degree-3 products in float range
+            x, y, z = x * s, y * s, z * s
+        p.append((x - ray.shear_x * z, y - ray.shear_y * z, z))
     (ax, ay, az), (bx, by, bz), (cx, cy, cz) = p
     e_u = cx * by - cy * bx  # weight of A (v0)
     e_v = ax * cy - ay * cx  # weight of B (v1)
@@ -231,7 +237,7 @@ def _woop(T: _Types, ray: _Ray, q, tmax, active):
     det = e_u + e_v + e_w
     tt = (e_u * az + e_v * bz + e_w * cz) * ray.shear_z
     rcp = 1.0 / det
-    t = tt * rcp
+    t = tt * rcp if s == 1.0 else tt * rcp * (1.0 / s)
     hit = active & ~miss & (det != 0) & (t >= ray.tmin) & (t < tmax)
     return hit, t, e_v * rcp, e_w * rcp
 
@@ -264,6 +270,20 @@ def _slot(i, size: int):
     return i & (size - 1)
 
 
+def coord_scale(bvh) -> float:
+    """The power of two the triangle test scales ray-relative coordinates by: 1 for
+    scenes of extent 2^-16 .. 2^16, otherwise the one that brings the extent near 1.
+    The watertight test forms products of degree 3 in the coordinates (t = tt / det):
+    in float32 they overflow past ~1e12 and flush to zero below ~1e-12, where both this
+    test and Embree's miss every ray (measured). Scaling by a power of two is exact, so
+    it changes no result that did not under- or overflow."""
+    from .work_tree import area_scale_for
+
+    ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
+    s = area_scale_for(float(ext))
+    return 1.0 if 2.0**-16 <= s <= 2.0**16 else s
+
+
 def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
     """Rays that can be traced: finite origin/direction/tmin, tmin <= tmax, tmax not NaN."""
     ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
@@ -286,7 +306,7 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
     Float = type(o[0]) if dr.is_array_v(o[0]) else type(bvh.node_bounds)
     T = _Types(Float)
     n = dr.width((o, d, tmin, tmax))
-    ray = _Ray(T, o, d, tmin)
+    ray = _Ray(T, o, d, tmin, scale=coord_scale(bvh))
     bounds, child = T.Float(bvh.node_bounds), T.UInt32(bvh.node_child)
     if dr.width(child) == 0:  # root is a leaf: gathers need a non-empty (never read) source
         bounds, child = dr.zeros(T.Float, 12), dr.zeros(T.UInt32, 2)
@@ -737,7 +757,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
     n = dr.width((o, d, tmin, tmax))
-    ray = _Ray(T, o, d, tmin)
+    ray = _Ray(T, o, d, tmin, scale=coord_scale(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
     ok = _ray_ok(T, ray, d, t0, active)
     zero = dr.zeros(T.UInt32, n)  # per-lane zero (the dr.Local literal trap)
@@ -844,6 +864,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     skipped by packets in which no lane has finished. Returns (t, ref, u, v)."""
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
+    scale = coord_scale(wb)
     n = dr.width((o, d, tmin, tmax))
     f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
     f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
@@ -873,7 +894,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         g = []
         for j in range(4):
             g += _split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
-        ray = _Ray(T, g[0:3], g[3:6], g[6])
+        ray = _Ray(T, g[0:3], g[3:6], g[6], scale=scale)
         ok = _ray_ok(T, ray, g[3:6], g[7], load)
         rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
         cur = dr.select(load, dr.select(ok, zero, NONE), cur)
@@ -896,7 +917,8 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
             label="trbvh_swap",
         )
         st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
-        _leaf_rounds(T, wd, _Ray(T, None, None, None, state=tuple(rs)), st, any_hit, False)
+        ray = _Ray(T, None, None, None, state=tuple(rs), scale=scale)
+        _leaf_rounds(T, wd, ray, st, any_hit, False)
         cur, sp, stack, tc, te, t, ref, u, v = st[:9]
         return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)
 

@@ -126,6 +126,36 @@ def test_watertight_rays_are_exact_on_the_cube_grid() -> None:
         assert (on_line & (s >= 0) & (s <= 1)).any()
 
 
+# --------------------------------------------------------------------------- scene scale
+
+
+@pytest.mark.parametrize("exponent", [-100, -60, 60, 100])
+def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
+    """Bug fixed: the watertight test forms products of degree 3 in the coordinates, which
+    in float32 overflow past ~1e12 and flush to zero below ~1e-12; a soup scaled to ~1e18
+    or ~1e-18 then missed every ray (as Mitsuba's Embree does, measured). The test now
+    scales ray-relative coordinates by a power of two near 1 / scene size
+    (``traverse.coord_scale``), exactly, for the binary and the wide traversal."""
+    from trbvh.drjit_kernels.wide import collapse as wide_collapse
+
+    pos, idx = CASES["random_soup"](True)
+    pos = (np.asarray(pos, np.float32) * np.float32(2.0**exponent)).astype(np.float32)
+    bvh = build(pos, idx)
+    _check_hits(pos, idx, bvh, 300, seed=5)
+    _check_hits(pos, idx, wide_collapse(bvh, 4), 300, seed=6)
+
+
+def test_huge_closed_mesh_stays_watertight() -> None:
+    """The exact power-of-two scaling keeps the edge decisions of the watertight test: no
+    ray through a shared edge or vertex of a closed mesh at 2^70 (~1e21) passes through."""
+    pos, idx = icosphere(3)
+    k = np.float32(2.0**70)
+    pos = (pos * k).astype(np.float32)
+    o, d = edge_vertex_rays(pos, idx, 20_000, np.zeros(3), 0.5 * float(k), seed=4)
+    hits = trace_ours(build(pos, idx), o, d)
+    assert int((hits["prim"] < 0).sum()) == 0
+
+
 # --------------------------------------------------------------------------- determinism
 
 _DET_CASES = ["shared_centroid", "half_duplicated", "offset_1e6", "zero_area_mixed"]
