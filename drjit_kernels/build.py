@@ -20,7 +20,7 @@ import numpy as np
 from .backend import fmax, fmin, module_named
 from .collapse import collapse
 from .fit import fit, recost_nodes
-from .layout import Bvh
+from .layout import Bvh, flush_denormals
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
 from .split import (
@@ -151,6 +151,7 @@ def _as_arrays(m: Any, positions: Any, indices: Any) -> tuple[Any, Any, int, int
     if idx.dtype.kind == "i" and idx.size and int(idx.min()) < 0:
         f = int(np.argmax((idx < 0).any(axis=1)))
         raise InvalidGeometryError(f"triangle {f} has a negative vertex index {idx[f].tolist()}")
+    pos = flush_denormals(pos)
     return m.Float(pos.ravel()), m.UInt32(idx.astype(np.uint32).ravel()), len(pos), len(idx)
 
 

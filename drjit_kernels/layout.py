@@ -15,6 +15,10 @@ References (``R`` >= number of triangles; more with pre-splitting):
   ``ref_verts``    Float, 9*R: the triangle's three vertices (v0, v1, v2, xyz each) in leaf
                    order, so the leaf loop reads triangles without an indirection.
 ``root`` is a child reference: an internal node (0) or, for tiny inputs, a single leaf.
+
+Coordinates are the input's, except that denormal ones (0 < |x| < 2^-126) are flushed to
+zero (``flush_denormals``): Dr.Jit's worker threads do so in every arithmetic operation,
+so the boxes could not contain them, and the builder stores the vertices it bounded.
 """
 
 from __future__ import annotations
@@ -25,6 +29,13 @@ from typing import Any
 import numpy as np
 
 LEAF_BIT = 0x80000000
+
+
+def flush_denormals(pos: np.ndarray) -> np.ndarray:
+    """float32 ``pos`` with every denormal coordinate (0 < |x| < 2^-126) set to zero, a
+    copy only where there is one (see the module docstring)."""
+    tiny = np.abs(pos) < np.finfo(np.float32).tiny
+    return np.where(tiny, np.float32(0.0), pos) if tiny.any() else pos
 
 
 @dataclass

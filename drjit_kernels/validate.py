@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .layout import LEAF_BIT, Bvh
+from .layout import LEAF_BIT, Bvh, flush_denormals
 
 
 class BvhInvalidError(ValueError):
@@ -35,8 +35,9 @@ def _first(mask: np.ndarray) -> int:
 
 
 def _as_mesh(positions: Any, indices: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Accept numpy or Dr.Jit, flat or (n, 3)."""
-    p = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
+    """Accept numpy or Dr.Jit, flat or (n, 3); coordinates as the builder stores them
+    (``layout.flush_denormals``)."""
+    p = flush_denormals(np.asarray(positions, dtype=np.float32).reshape(-1, 3))
     i = np.asarray(indices).astype(np.int64).reshape(-1, 3)
     return p, i
 

@@ -129,18 +129,22 @@ def test_watertight_rays_are_exact_on_the_cube_grid() -> None:
 # --------------------------------------------------------------------------- scene scale
 
 
-@pytest.mark.parametrize("exponent", [-100, -60, 60, 100])
+@pytest.mark.parametrize("exponent", [-120, -100, -60, 60, 100])
 def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     """Bug fixed: the watertight test forms products of degree 3 in the coordinates, which
     in float32 overflow past ~1e12 and flush to zero below ~1e-12; a soup scaled to ~1e18
     or ~1e-18 then missed every ray (as Mitsuba's Embree does, measured). The test now
     scales ray-relative coordinates by a power of two near 1 / scene size
-    (``traverse.coord_scale``), exactly, for the binary and the wide traversal."""
+    (``traverse.coord_scale``), exactly, for the binary and the wide traversal. At 2^-120,
+    1.6% of the coordinates are denormal: flushed to zero (``layout.flush_denormals``),
+    the BVH is valid for them (it was not: boxes built with flushed arithmetic did not
+    contain the denormal vertices)."""
     from trbvh.drjit_kernels.wide import collapse as wide_collapse
 
     pos, idx = CASES["random_soup"](True)
     pos = (np.asarray(pos, np.float32) * np.float32(2.0**exponent)).astype(np.float32)
     bvh = build(pos, idx)
+    validate_bvh(bvh, pos, idx)
     _check_hits(pos, idx, bvh, 300, seed=5)
     _check_hits(pos, idx, wide_collapse(bvh, 4), 300, seed=6)
 
