@@ -196,7 +196,8 @@ def triangle_boxes(m: Any, pos: Any, idx: Any, nf: int) -> tuple[list, list]:
 
 def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -> tuple:
     nf = dr.width(lo[0])
-    cen = [0.5 * (lo[k] + hi[k]) for k in range(3)]
+    # Halves first: lo + hi overflows for coordinates past 2^127 (the same value elsewhere).
+    cen = [0.5 * lo[k] + 0.5 * hi[k] for k in range(3)]
     clo = [float(dr.min(c)[0]) for c in cen]
     chi = [float(dr.max(c)[0]) for c in cen]
     codes = morton_codes(cen, clo, chi, cfg.morton_bits)

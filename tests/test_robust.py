@@ -129,7 +129,7 @@ def test_watertight_rays_are_exact_on_the_cube_grid() -> None:
 # --------------------------------------------------------------------------- scene scale
 
 
-@pytest.mark.parametrize("exponent", [-120, -100, -60, 60, 100])
+@pytest.mark.parametrize("exponent", [-120, -100, -60, 60, 100, 126])
 def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     """Bug fixed: the watertight test forms products of degree 3 in the coordinates, which
     in float32 overflow past ~1e12 and flush to zero below ~1e-12; a soup scaled to ~1e18
