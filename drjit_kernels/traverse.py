@@ -49,6 +49,7 @@ ray (all loops together).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -271,17 +272,24 @@ def _slot(i, size: int):
 
 
 def coord_scale(bvh) -> float:
-    """The power of two the triangle test scales ray-relative coordinates by: 1 for
-    scenes of extent 2^-16 .. 2^16, otherwise the one that brings the extent near 1.
-    The watertight test forms products of degree 3 in the coordinates (t = tt / det):
-    in float32 they overflow past ~1e12 and flush to zero below ~1e-12, where both this
-    test and Embree's miss every ray (measured). Scaling by a power of two is exact, so
-    it changes no result that did not under- or overflow."""
-    from .work_tree import area_scale_for
+    """The power of two the triangle test scales ray-relative coordinates by.
 
+    The watertight test forms products of degree 3 in them (t = tt / det): in float32 they
+    overflow past ~2^42 and flush to zero below ~2^-42, where both this test and Embree's
+    miss (measured: every ray of a scene at ~1e17). Unscaled, a scene of extent 2^e is
+    safe for -18 <= e <= 40: its extent cubes below 2^128 and details at float32's relative
+    precision (2^-24 of it) above 2^-126. Larger scenes have their extent mapped to 2^40,
+    smaller ones to 1, which keeps the most of the small end (a detail near the ray in a
+    huge scene). Scaling by a power of two is exact, so it changes no result that did not
+    under- or overflow."""
     ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
-    s = area_scale_for(float(ext))
-    return 1.0 if 2.0**-16 <= s <= 2.0**16 else s
+    ext = float(ext)
+    if not (ext > 0 and math.isfinite(ext)):
+        return 1.0
+    e = math.frexp(ext)[1]  # ext in [2^(e-1), 2^e)
+    if -18 <= e <= 40:
+        return 1.0
+    return 2.0 ** max(min(40 - e if e > 40 else -e, 100), -100)
 
 
 def _ray_ok(T: _Types, ray: _Ray, d, t0, active):

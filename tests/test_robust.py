@@ -20,6 +20,7 @@ import trbvh.drjit_kernels  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from oracles import brute_force_closest_hit
+from trbvh.drjit_kernels import traverse
 from trbvh.drjit_kernels.build import build
 from trbvh.drjit_kernels.validate import validate_bvh
 from trbvh.eval.cmd_stress import aimed_rays, compare, trace_ours
@@ -147,6 +148,25 @@ def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     validate_bvh(bvh, pos, idx)
     _check_hits(pos, idx, bvh, 300, seed=5)
     _check_hits(pos, idx, wide_collapse(bvh, 4), 300, seed=6)
+
+
+def test_small_details_of_a_large_scene_hit_like_brute_force() -> None:
+    """A cluster of 2^-8-sized triangles beside triangles 2^34 away (extent ~1.7e10), rays
+    from just outside the cluster: unscaled, the triangle test is exact for this scene,
+    and a scale mapping the extent to ~1 (as a first version of ``coord_scale`` did
+    beyond 2^16) flushed the cluster's products of degree 3 to zero."""
+    pos, idx = CASES["random_soup"](True)
+    cluster = (np.asarray(pos, np.float32) * np.float32(2.0**-8)).astype(np.float32)
+    far = np.array([[2.0**34, 0, 0], [2.0**34, 1, 0], [2.0**34, 0, 1]], np.float32)
+    all_pos = np.concatenate([cluster, far])
+    all_idx = np.concatenate([idx, np.array([[0, 1, 2]], np.uint32) + len(cluster)])
+    assert traverse.coord_scale(build(all_pos, all_idx)) == 1.0
+    o, d, scale = aimed_rays(cluster, idx, 300, seed=9)  # starting beside the cluster
+    bvh = build(all_pos, all_idx)
+    ours = trace_ours(bvh, o, d)
+    t, prim = brute_force_closest_hit(all_pos, all_idx, o.astype(np.float64), d.astype(np.float64))
+    res = compare(all_pos, all_idx, o, d, scale, ours, {"t": t, "prim": prim})
+    assert res["disagree"] == 0, res
 
 
 def test_huge_closed_mesh_stays_watertight() -> None:
