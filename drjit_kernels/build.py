@@ -194,7 +194,11 @@ def triangle_boxes(m: Any, pos: Any, idx: Any, nf: int) -> tuple[list, list]:
     return lo, hi
 
 
-def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -> tuple:
+def _initial_tree(
+    m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer, extent: float | None = None
+) -> tuple:
+    """Morton order, radix tree and leaf records of the references' boxes ``lo``/``hi``;
+    ``extent``: the scene's size, the unit of areas (the centroids' if not given)."""
     nf = dr.width(lo[0])
     # Halves first: lo + hi overflows for coordinates past 2^127 (the same value elsewhere).
     cen = [0.5 * lo[k] + 0.5 * hi[k] for k in range(3)]
@@ -228,8 +232,10 @@ def _initial_tree(m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer) -
     nlo = [node_array(lo[k], 0.0) for k in range(3)]
     nhi = [node_array(hi[k], 0.0) for k in range(3)]
     count = node_array(dr.full(m.UInt32, 1, nf), 0)
-    # The unit of all areas and costs, from the centroid bounds (see work_tree.area).
-    scale = dr.opaque(m.Float, area_scale_for(max(h - l for l, h in zip(clo, chi, strict=True))))
+    # The unit of all areas and costs (see work_tree.area).
+    if extent is None:
+        extent = max(h - lo_ for lo_, h in zip(clo, chi, strict=True))
+    scale = dr.opaque(m.Float, area_scale_for(extent))
     cost = cfg.ct * area(nlo, nhi, scale)
     records = dr.empty(m.Float, NODE_FLOATS * (2 * nf - 1))  # every record written here
     scatter_records(records, pack_nodes(m, nlo, nhi, count, cost), node)
@@ -397,8 +403,9 @@ def _tree_bvh(
 def _grow(m: Any, refs: tuple, ctx: tuple, report: dict, last: int | None = None) -> tuple:
     """Radix tree, fit and treelet rounds up to ``last`` over ``refs``: (tree, the
     references' sorted order, whether the rounds ended for good)."""
-    cfg, timer, _, _ = ctx
-    tree, perm = _initial_tree(m, refs[0], refs[1], cfg, timer)
+    cfg, timer, bounds, _ = ctx
+    extent = max(h - lo for lo, h in zip(*bounds, strict=True)) if bounds else None
+    tree, perm = _initial_tree(m, refs[0], refs[1], cfg, timer, extent)
     levels = fit(tree, cfg.cost_model(), cfg.freeze)
     timer.lap("fit")
     report["sah_initial"] = root_sah(tree)

@@ -280,8 +280,9 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     assert report["rounds_run"] == 3
 
 
+@pytest.mark.parametrize("mesh", ["soup", "shared_centroid"])
 @pytest.mark.parametrize("exponent", [-100, -66, 66, 100, 126])
-def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int) -> None:
+def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int, mesh: str) -> None:
     """Bug fixed: areas and SAH costs were float32 in world units, so at 2^66 (~7e19)
     every area overflowed (SAH NaN, the whole mesh in one leaf of 3000 triangles, past
     max_leaf) and at 2^-66 every area underflowed (SAH 0, a degenerate tree). Areas are now
@@ -289,11 +290,16 @@ def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int) -> None:
     scaled by any power of two builds the same tree, its boxes scaled exactly. At 2^126
     (coordinates ~1e38) the centroids' lo + hi overflowed too, and the scale itself was a
     denormal (2^-127), flushed to zero: centroids are now halves summed, the scale is
-    clamped to 2^-100 .. 2^100."""
-    pos, idx = random_soup(3000, seed=13)
+    clamped to 2^-100 .. 2^100. The unit comes from the scene's box, not its centroids:
+    all centroids of ``shared_centroid`` coincide."""
+    from trbvh.eval.stiff import CASES
+
+    pos, idx = random_soup(3000, seed=13) if mesh == "soup" else CASES[mesh](True)
     pos = np.asarray(pos, np.float32)
-    ref = build(pos, idx)
     k = np.float32(2.0**exponent)
+    if not np.isfinite(pos * k).all():
+        pytest.skip(f"{mesh} scaled by 2^{exponent} is not finite in float32")
+    ref = build(pos, idx)
     got = build(pos * k, idx)
     for f in ("node_child", "leaf_first", "leaf_count", "ref_tri"):
         assert np.array_equal(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))), f
