@@ -140,11 +140,11 @@ def _smax(a, b):
 
 class _Ray:
     """Per-ray constants: box-test reciprocals and the watertight shear/permutation;
-    ``scale``: the power of two the triangle test multiplies coordinates by
-    (``coord_scale``)."""
+    ``adaptive``: the triangle test scales each triangle's ray-relative coordinates by a
+    power of two (``adaptive_scaling``)."""
 
-    def __init__(self, T: _Types, o, d, tmin, state: tuple | None = None, scale: float = 1.0):
-        self.scale = scale
+    def __init__(self, T: _Types, o, d, tmin, state: tuple | None = None, adaptive=False):
+        self.adaptive = adaptive
         if state is not None:
             self._from_state(state)
             return
@@ -214,13 +214,12 @@ def _triangle(T: _Types, verts, ray: _Ray, ref, tmax, active):
 
 def _woop(T: _Types, ray: _Ray, q, tmax, active):
     """The watertight test proper, on vertices ``q[j]`` already permuted to (kx, ky, kz)."""
-    p = []
-    s = ray.scale
-    for j in range(3):
-        x, y, z = (q[j][i] - ray.ok[i] for i in range(3))
-        if s != 1.0:  # exact (a power of two): keeps degree-3 products in float range
-            x, y, z = x * s, y * s, z * s
-        p.append((x - ray.shear_x * z, y - ray.shear_y * z, z))
+    rel = [[q[j][i] - ray.ok[i] for i in range(3)] for j in range(3)]
+    s = inv_s = None
+    if ray.adaptive:
+        s, inv_s = _pow2_scale(T, rel)
+        rel = [[x * s for x in r] for r in rel]
+    p = [(x - ray.shear_x * z, y - ray.shear_y * z, z) for x, y, z in rel]
     (ax, ay, az), (bx, by, bz), (cx, cy, cz) = p
     e_u = cx * by - cy * bx  # weight of A (v0)
     e_v = ax * cy - ay * cx  # weight of B (v1)
@@ -238,9 +237,25 @@ def _woop(T: _Types, ray: _Ray, q, tmax, active):
     det = e_u + e_v + e_w
     tt = (e_u * az + e_v * bz + e_w * cz) * ray.shear_z
     rcp = 1.0 / det
-    t = tt * rcp if s == 1.0 else tt * rcp * (1.0 / s)
+    t = tt * rcp if s is None else tt * rcp * inv_s
     hit = active & ~miss & (det != 0) & (t >= ray.tmin) & (t < tmax)
     return hit, t, e_v * rcp, e_w * rcp
+
+
+def _pow2_scale(T: _Types, rel: list) -> tuple:
+    """(s, 1/s): the power of two that brings the largest of the 9 ray-relative coordinates
+    into [1, 2), from its float exponent (s = 1 where it is zero or denormal). Multiplying
+    by it is exact, so each edge function keeps its sign and t its value."""
+    m = None
+    for r in rel:
+        for x in r:
+            a = dr.abs(x)
+            m = a if m is None else _smax(a, m)
+    e = dr.minimum((dr.reinterpret_array(T.UInt32, m) >> 23) & 0xFF, 253)
+    normal = e > 0
+    s = dr.select(normal, dr.reinterpret_array(T.Float, (254 - e) << 23), 1.0)
+    inv_s = dr.select(normal, dr.reinterpret_array(T.Float, e << 23), 1.0)
+    return s, inv_s
 
 
 def _edges64(T: _Types, p):
@@ -271,25 +286,24 @@ def _slot(i, size: int):
     return i & (size - 1)
 
 
-def coord_scale(bvh) -> float:
-    """The power of two the triangle test scales ray-relative coordinates by.
+def adaptive_scaling(bvh) -> bool:
+    """Whether the triangle test scales each triangle's ray-relative coordinates.
 
     The watertight test forms products of degree 3 in them (t = tt / det): in float32 they
     overflow past ~2^42 and flush to zero below ~2^-42, where both this test and Embree's
     miss (measured: every ray of a scene at ~1e17). Unscaled, a scene of extent 2^e is
     safe for -18 <= e <= 40: its extent cubes below 2^128 and details at float32's relative
-    precision (2^-24 of it) above 2^-126. Larger scenes have their extent mapped to 2^40,
-    smaller ones to 1, which keeps the most of the small end (a detail near the ray in a
-    huge scene). Scaling by a power of two is exact, so it changes no result that did not
-    under- or overflow."""
+    precision (2^-24 of it) above 2^-126. Outside that window, each test brings its
+    triangle's largest coordinate to [1, 2) by a power of two (``_pow2_scale``): exact, so
+    a result changes only where it would have under- or overflowed, and both a huge
+    ground plane and the ordinary objects on it are hit (one scale per scene cannot keep
+    both in range). It costs ~40 operations per triangle test, so the window stays
+    unscaled."""
     ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
     ext = float(ext)
     if not (ext > 0 and math.isfinite(ext)):
-        return 1.0
-    e = math.frexp(ext)[1]  # ext in [2^(e-1), 2^e)
-    if -18 <= e <= 40:
-        return 1.0
-    return 2.0 ** max(min(40 - e if e > 40 else -e, 100), -100)
+        return False
+    return not -18 <= math.frexp(ext)[1] <= 40
 
 
 def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
@@ -314,7 +328,7 @@ def _traverse(bvh: Bvh, o, d, tmin, tmax, any_hit: bool, counters: bool, active=
     Float = type(o[0]) if dr.is_array_v(o[0]) else type(bvh.node_bounds)
     T = _Types(Float)
     n = dr.width((o, d, tmin, tmax))
-    ray = _Ray(T, o, d, tmin, scale=coord_scale(bvh))
+    ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(bvh))
     bounds, child = T.Float(bvh.node_bounds), T.UInt32(bvh.node_child)
     if dr.width(child) == 0:  # root is a leaf: gathers need a non-empty (never read) source
         bounds, child = dr.zeros(T.Float, 12), dr.zeros(T.UInt32, 2)
@@ -765,7 +779,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
     n = dr.width((o, d, tmin, tmax))
-    ray = _Ray(T, o, d, tmin, scale=coord_scale(wb))
+    ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
     ok = _ray_ok(T, ray, d, t0, active)
     zero = dr.zeros(T.UInt32, n)  # per-lane zero (the dr.Local literal trap)
@@ -872,7 +886,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     skipped by packets in which no lane has finished. Returns (t, ref, u, v)."""
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
-    scale = coord_scale(wb)
+    adaptive = adaptive_scaling(wb)
     n = dr.width((o, d, tmin, tmax))
     f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
     f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
@@ -902,7 +916,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         g = []
         for j in range(4):
             g += _split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
-        ray = _Ray(T, g[0:3], g[3:6], g[6], scale=scale)
+        ray = _Ray(T, g[0:3], g[3:6], g[6], adaptive=adaptive)
         ok = _ray_ok(T, ray, g[3:6], g[7], load)
         rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
         cur = dr.select(load, dr.select(ok, zero, NONE), cur)
@@ -925,7 +939,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
             label="trbvh_swap",
         )
         st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
-        ray = _Ray(T, None, None, None, state=tuple(rs), scale=scale)
+        ray = _Ray(T, None, None, None, state=tuple(rs), adaptive=adaptive)
         _leaf_rounds(T, wd, ray, st, any_hit, False)
         cur, sp, stack, tc, te, t, ref, u, v = st[:9]
         return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)

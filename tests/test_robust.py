@@ -23,6 +23,7 @@ from oracles import brute_force_closest_hit
 from trbvh.drjit_kernels import traverse
 from trbvh.drjit_kernels.build import build
 from trbvh.drjit_kernels.validate import validate_bvh
+from trbvh.drjit_kernels.wide import collapse as wide_collapse
 from trbvh.eval.cmd_stress import aimed_rays, compare, trace_ours
 from trbvh.eval.stiff import CASES, cube_grid, icosphere
 from trbvh.eval.watertight import edge_vertex_rays, edges_of
@@ -135,13 +136,11 @@ def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     """Bug fixed: the watertight test forms products of degree 3 in the coordinates, which
     in float32 overflow past ~1e12 and flush to zero below ~1e-12; a soup scaled to ~1e18
     or ~1e-18 then missed every ray (as Mitsuba's Embree does, measured). The test now
-    scales ray-relative coordinates by a power of two near 1 / scene size
-    (``traverse.coord_scale``), exactly, for the binary and the wide traversal. At 2^-120,
+    scales each triangle's ray-relative coordinates by a power of two
+    (``traverse.adaptive_scaling``), exactly, for the binary and the wide traversal. At 2^-120,
     1.6% of the coordinates are denormal: flushed to zero (``layout.flush_denormals``),
     the BVH is valid for them (it was not: boxes built with flushed arithmetic did not
     contain the denormal vertices)."""
-    from trbvh.drjit_kernels.wide import collapse as wide_collapse
-
     pos, idx = CASES["random_soup"](True)
     pos = (np.asarray(pos, np.float32) * np.float32(2.0**exponent)).astype(np.float32)
     bvh = build(pos, idx)
@@ -153,20 +152,48 @@ def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
 def test_small_details_of_a_large_scene_hit_like_brute_force() -> None:
     """A cluster of 2^-8-sized triangles beside triangles 2^34 away (extent ~1.7e10), rays
     from just outside the cluster: unscaled, the triangle test is exact for this scene,
-    and a scale mapping the extent to ~1 (as a first version of ``coord_scale`` did
+    and one scale for the scene mapping its extent to ~1 (a first version of the scaling,
     beyond 2^16) flushed the cluster's products of degree 3 to zero."""
     pos, idx = CASES["random_soup"](True)
     cluster = (np.asarray(pos, np.float32) * np.float32(2.0**-8)).astype(np.float32)
     far = np.array([[2.0**34, 0, 0], [2.0**34, 1, 0], [2.0**34, 0, 1]], np.float32)
     all_pos = np.concatenate([cluster, far])
     all_idx = np.concatenate([idx, np.array([[0, 1, 2]], np.uint32) + len(cluster)])
-    assert traverse.coord_scale(build(all_pos, all_idx)) == 1.0
+    assert not traverse.adaptive_scaling(build(all_pos, all_idx))
     o, d, scale = aimed_rays(cluster, idx, 300, seed=9)  # starting beside the cluster
     bvh = build(all_pos, all_idx)
     ours = trace_ours(bvh, o, d)
     t, prim = brute_force_closest_hit(all_pos, all_idx, o.astype(np.float64), d.astype(np.float64))
     res = compare(all_pos, all_idx, o, d, scale, ours, {"t": t, "prim": prim})
     assert res["disagree"] == 0, res
+
+
+def test_objects_on_a_huge_ground_plane_and_the_plane_hit_like_brute_force() -> None:
+    """An "infinite" ground plane (two triangles spanning +-2^100) under an ordinary soup:
+    one scale per scene cannot keep both in float range (the plane's products of degree 3
+    overflow unscaled; scaled to the plane, the soup's flush). Scaling each test by its
+    own triangle's size hits both: rays at the soup and rays down onto the plane."""
+    pos, idx = CASES["random_soup"](True)
+    soup = np.asarray(pos, np.float32)
+    big = np.float32(2.0**100)
+    plane = np.array([[-big, -big, -2], [big, -big, -2], [big, big, -2], [-big, big, -2]],
+                     np.float32)  # fmt: skip
+    all_pos = np.concatenate([soup, plane])
+    all_idx = np.concatenate([idx, np.array([[0, 1, 2], [0, 2, 3]], np.uint32) + len(soup)])
+    bvh = build(all_pos, all_idx)
+    assert traverse.adaptive_scaling(bvh)
+    o1, d1, s1 = aimed_rays(soup, idx, 200, seed=2)
+    rng = np.random.default_rng(3)
+    o2 = np.c_[rng.uniform(-50, 50, (200, 2)), np.full(200, 5.0)].astype(np.float32)
+    d2 = np.tile(np.array([0, 0, -1], np.float32), (200, 1))
+    for o, d, scale in ((o1, d1, s1), (o2, d2, np.full(200, 7.0))):
+        for accel in (bvh, wide_collapse(bvh, 4)):
+            ours = trace_ours(accel, o, d)
+            t, prim = brute_force_closest_hit(all_pos, all_idx, o.astype(np.float64),
+                                              d.astype(np.float64))  # fmt: skip
+            res = compare(all_pos, all_idx, o, d, scale, ours, {"t": t, "prim": prim})
+            assert res["disagree"] == 0, res
+    assert (trace_ours(bvh, o2, d2)["prim"] >= 0).all()  # every ray down meets something
 
 
 def test_huge_closed_mesh_stays_watertight() -> None:
