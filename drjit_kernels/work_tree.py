@@ -135,13 +135,14 @@ def area(lo: list, hi: list, scale: Any) -> Any:
 
 
 def area_scale_for(extent: float) -> float:
-    """The power of two that brings ``extent`` (the scene's size) into [0.5, 1), within
-    2^-100 .. 2^100 (a float32 scale must not itself be denormal or infinite: extents of
-    2^-149 .. 2^128 then land in 2^-49 .. 2^28); 1 for a flat, empty or non-finite
-    extent."""
+    """The power of two that brings ``extent`` (the scene's size) to [2^49, 2^50), within
+    2^-100 .. 2^100 (a float32 scale must itself be normal); 1 for a flat, empty or
+    non-finite extent. High in the float range, not near 1: the scene's area is then
+    ~2^100 and its SAH cost below 2^115, while the area of a part 2^-106 of its size is
+    still a normal float (a soup on a +-2^100 ground plane keeps its own SAH)."""
     if not (extent > 0 and math.isfinite(extent)):
         return 1.0
-    return 2.0 ** min(max(-math.frexp(extent)[1], -100), 100)
+    return 2.0 ** min(max(50 - math.frexp(extent)[1], -100), 100)
 
 
 def children_of(tree: WorkTree, nodes: Any) -> Any:

@@ -194,6 +194,11 @@ def test_objects_on_a_huge_ground_plane_and_the_plane_hit_like_brute_force() -> 
             res = compare(all_pos, all_idx, o, d, scale, ours, {"t": t, "prim": prim})
             assert res["disagree"] == 0, res
     assert (trace_ours(bvh, o2, d2)["prim"] >= 0).all()  # every ray down meets something
+    # The soup keeps its own SAH optimisation under the plane: its areas are 2^-212 of the
+    # plane's, normal floats only in a unit high in the float range (work_tree.area_scale_for;
+    # with the scene mapped to ~1 they flushed to zero and round 1 rewrote 2 treelets).
+    rewritten = int(bvh.report["decisions"][0].split(",")[1].split()[0])
+    assert rewritten > 100, bvh.report["decisions"][0]
 
 
 def test_huge_closed_mesh_stays_watertight() -> None:
