@@ -125,11 +125,12 @@ def leaf_cost(a: Any, count: Any, ct: float, max_leaf: int) -> Any:
 
 def area(lo: list, hi: list, scale: Any) -> Any:
     """Surface area of boxes given as component lists (zero for an empty/point box), with
-    every extent multiplied by ``scale`` first: a power of two near 1 / (scene extent)
-    (``area_scale_for``), so that areas and costs are neither denormal (flushed to zero by
-    Dr.Jit's worker threads) nor infinite for scenes of any size. Scaling every extent by a
-    power of two scales every area and SAH cost exactly by its square, so no decision of
-    the builder depends on it where nothing under- or overflows."""
+    every extent multiplied by ``scale`` first: the power of two that maps the scene's
+    extent to ~2^50 (``area_scale_for``), so that areas and costs are neither denormal
+    (flushed to zero by Dr.Jit's worker threads) nor infinite for scenes of any size.
+    Scaling every extent by a power of two scales every area and SAH cost exactly by its
+    square, so no decision of the builder depends on it where nothing under- or
+    overflows."""
     dx, dy, dz = (fmax((hi[k] - lo[k]) * scale, 0.0) for k in range(3))
     return 2.0 * (dx * dy + dy * dz + dz * dx)
 

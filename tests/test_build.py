@@ -286,7 +286,8 @@ def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int, mesh: str)
     """Bug fixed: areas and SAH costs were float32 in world units, so at 2^66 (~7e19)
     every area overflowed (SAH NaN, the whole mesh in one leaf of 3000 triangles, past
     max_leaf) and at 2^-66 every area underflowed (SAH 0, a degenerate tree). Areas are now
-    taken in units of a power of two near the scene's size (``work_tree.area``), so a mesh
+    taken in a power-of-two unit that maps the scene's size to ~2^50 (``work_tree.area``),
+    so a mesh
     scaled by any power of two builds the same tree, its boxes scaled exactly. At 2^126
     (coordinates ~1e38) the centroids' lo + hi overflowed too, and the scale itself was a
     denormal (2^-127), flushed to zero: centroids are now halves summed, the scale is
