@@ -283,16 +283,16 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
 @pytest.mark.parametrize("mesh", ["soup", "shared_centroid"])
 @pytest.mark.parametrize("exponent", [-100, -66, 66, 100, 126])
 def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int, mesh: str) -> None:
-    """Bug fixed: areas and SAH costs were float32 in world units, so at 2^66 (~7e19)
-    every area overflowed (SAH NaN, the whole mesh in one leaf of 3000 triangles, past
-    max_leaf) and at 2^-66 every area underflowed (SAH 0, a degenerate tree). Areas are now
-    taken in a power-of-two unit that maps the scene's size to ~2^50 (``work_tree.area``),
-    so a mesh
-    scaled by any power of two builds the same tree, its boxes scaled exactly. At 2^126
-    (coordinates ~1e38) the centroids' lo + hi overflowed too, and the scale itself was a
-    denormal (2^-127), flushed to zero: centroids are now halves summed, the scale is
-    clamped to 2^-100 .. 2^100. The unit comes from the scene's box, not its centroids:
-    all centroids of ``shared_centroid`` coincide."""
+    """Bug fixed: areas and SAH costs were float32 in world units, so at 2^66 (~7e19) every
+    area overflowed (SAH NaN, the whole mesh in one leaf of 3000 triangles, past
+    max_leaf) and at 2^-66 every area underflowed (SAH 0, a degenerate tree). Areas are
+    now taken in a power-of-two unit that maps the scene's size to ~2^50
+    (``work_tree.area``), so a mesh scaled by any power of two builds the same tree, its
+    boxes scaled exactly. At 2^126 (coordinates ~1e38) the centroids' lo + hi overflowed
+    too, and the scale itself was a denormal (2^-127), flushed to zero: centroids are
+    now halves summed, the scale is clamped to 2^-100 .. 2^100. The unit comes from the
+    scene's box, not its centroids: the centroids of ``shared_centroid`` nearly
+    coincide."""
     from trbvh.eval.stiff import CASES
 
     pos, idx = random_soup(3000, seed=13) if mesh == "soup" else CASES[mesh](True)
