@@ -20,7 +20,7 @@ import numpy as np
 from .backend import fmax, fmin, module_named
 from .collapse import collapse
 from .fit import fit, recost_nodes
-from .layout import Bvh, flush_denormals
+from .layout import Bvh, flush_denormals, scene_extent
 from .morton import morton_codes
 from .radix_tree import build_radix_tree
 from .split import (
@@ -194,11 +194,16 @@ def triangle_boxes(m: Any, pos: Any, idx: Any, nf: int) -> tuple[list, list]:
     return lo, hi
 
 
+def box_bounds(lo: list, hi: list) -> tuple:
+    """((lo xyz), (hi xyz)) as Python floats: the box of all triangle boxes."""
+    return tuple(float(dr.min(a)[0]) for a in lo), tuple(float(dr.max(a)[0]) for a in hi)
+
+
 def _initial_tree(
-    m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer, extent: float | None = None
+    m: Any, lo: list, hi: list, cfg: BuildConfig, timer: _Timer, extent: float
 ) -> tuple:
     """Morton order, radix tree and leaf records of the references' boxes ``lo``/``hi``;
-    ``extent``: the scene's size, the unit of areas (the centroids' if not given)."""
+    ``extent``: the scene's size (``layout.scene_extent``), which sets the unit of areas."""
     nf = dr.width(lo[0])
     # Halves first: lo + hi overflows for coordinates past 2^127 (the same value elsewhere).
     cen = [0.5 * lo[k] + 0.5 * hi[k] for k in range(3)]
@@ -232,10 +237,7 @@ def _initial_tree(
     nlo = [node_array(lo[k], 0.0) for k in range(3)]
     nhi = [node_array(hi[k], 0.0) for k in range(3)]
     count = node_array(dr.full(m.UInt32, 1, nf), 0)
-    # The unit of all areas and costs (see work_tree.area).
-    if extent is None:
-        extent = max(h - lo_ for lo_, h in zip(clo, chi, strict=True))
-    scale = dr.opaque(m.Float, area_scale_for(extent))
+    scale = dr.opaque(m.Float, area_scale_for(extent))  # the unit of areas (work_tree.area)
     cost = cfg.ct * area(nlo, nhi, scale)
     records = dr.empty(m.Float, NODE_FLOATS * (2 * nf - 1))  # every record written here
     scatter_records(records, pack_nodes(m, nlo, nhi, count, cost), node)
@@ -404,8 +406,7 @@ def _grow(m: Any, refs: tuple, ctx: tuple, report: dict, last: int | None = None
     """Radix tree, fit and treelet rounds up to ``last`` over ``refs``: (tree, the
     references' sorted order, whether the rounds ended for good)."""
     cfg, timer, bounds, _ = ctx
-    extent = max(h - lo for lo, h in zip(*bounds, strict=True)) if bounds else None
-    tree, perm = _initial_tree(m, refs[0], refs[1], cfg, timer, extent)
+    tree, perm = _initial_tree(m, refs[0], refs[1], cfg, timer, scene_extent(*bounds))
     levels = fit(tree, cfg.cost_model(), cfg.freeze)
     timer.lap("fit")
     report["sah_initial"] = root_sah(tree)
@@ -539,10 +540,7 @@ def build(positions: Any, indices: Any = None, config: BuildConfig | None = None
     validate(m, pos, idx, nv, nf)
     lo, hi = triangle_boxes(m, pos, idx, nf)
     timer.lap("input")
-    bounds = (
-        tuple(float(dr.min(a)[0]) for a in lo),
-        tuple(float(dr.max(a)[0]) for a in hi),
-    )
+    bounds = box_bounds(lo, hi)
     bvh = _split_and_build(m, pos, idx, lo, hi, (cfg, timer, bounds, nf), report)
     counts = np.asarray(bvh.leaf_count)
     report.update(

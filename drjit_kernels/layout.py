@@ -31,6 +31,12 @@ import numpy as np
 LEAF_BIT = 0x80000000
 
 
+def scene_extent(lo: tuple, hi: tuple) -> float:
+    """The largest side of the box ``lo``/``hi`` (3 floats each): the scale the builder's
+    areas, the wide collapse and the triangle test adapt their float32 range to."""
+    return float(max(h - l for l, h in zip(lo, hi, strict=True)))
+
+
 def flush_denormals(pos: np.ndarray) -> np.ndarray:
     """float32 ``pos`` with every denormal coordinate (0 < |x| < 2^-126) set to zero, a
     copy only where there is one (see the module docstring)."""

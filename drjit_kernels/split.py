@@ -411,13 +411,19 @@ def clip_box(m: Any, v: list, blo: list, bhi: list) -> tuple[list, list]:
                     ok &= n[0] * c[0] + n[1] * c[1] + n[2] * c[2] >= -1e-9 * nn
                 add(p, ok)
 
-    # Outward rounding: float32 nearest, then one step out where it rounded inward.
+    # Outward rounding: float32 nearest, then one step out where it rounded inward. The
+    # step is at least the smallest normal float: a denormal one (1e-38 was) is flushed to
+    # zero by Dr.Jit's worker threads, so a box edge at ~0 stayed inward.
     out_lo, out_hi = [], []
     for k in range(3):
         lo32 = m.Float(acc_lo[k])
         hi32 = m.Float(acc_hi[k])
-        lo32 = dr.select(f64(lo32) > acc_lo[k], lo32 - fmax(dr.abs(lo32) * 2.0**-23, 1e-38), lo32)
-        hi32 = dr.select(f64(hi32) < acc_hi[k], hi32 + fmax(dr.abs(hi32) * 2.0**-23, 1e-38), hi32)
+        lo32 = dr.select(
+            f64(lo32) > acc_lo[k], lo32 - fmax(dr.abs(lo32) * 2.0**-23, 2.0**-126), lo32
+        )
+        hi32 = dr.select(
+            f64(hi32) < acc_hi[k], hi32 + fmax(dr.abs(hi32) * 2.0**-23, 2.0**-126), hi32
+        )
         out_lo.append(fmax(lo32, blo[k]))
         out_hi.append(fmin(hi32, bhi[k]))
     return out_lo, out_hi

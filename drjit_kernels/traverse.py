@@ -56,7 +56,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .layout import LEAF_BIT, Bvh
+from .layout import LEAF_BIT, Bvh, scene_extent
 
 STACK_SIZE = 128
 # Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest found.
@@ -299,8 +299,7 @@ def adaptive_scaling(bvh) -> bool:
     ground plane and the ordinary objects on it are hit (one scale per scene cannot keep
     both in range). It costs ~40 operations per triangle test, so the window stays
     unscaled."""
-    ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
-    ext = float(ext)
+    ext = scene_extent(bvh.bounds_lo, bvh.bounds_hi)
     if not (ext > 0 and math.isfinite(ext)):
         return False
     return not -18 <= math.frexp(ext)[1] <= 40

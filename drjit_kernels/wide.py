@@ -36,7 +36,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .layout import LEAF_BIT, Bvh
+from .layout import LEAF_BIT, Bvh, scene_extent
 from .work_tree import area_scale_for
 
 EMPTY = 0xFFFFFFFF  # an unused child slot
@@ -96,8 +96,7 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     if len(lcount) and lcount.max() > MAX_LEAF:
         raise ValueError(f"a leaf has {lcount.max()} references; the wide layout allows {MAX_LEAF}")
     levels_ref, levels_box = [], []
-    ext = max(h - lo for lo, h in zip(bvh.bounds_lo, bvh.bounds_hi, strict=True))
-    scale = np.float32(area_scale_for(float(ext)))
+    scale = np.float32(area_scale_for(scene_extent(bvh.bounds_lo, bvh.bounds_hi)))
     if bvh.root & LEAF_BIT:  # tiny input: one wide node holding the single leaf
         refs = np.full((1, width), EMPTY, np.uint32)
         boxes = np.empty((1, width, 6), np.float32)

@@ -225,10 +225,10 @@ def gather_ns(repeat: int = 3) -> float:
     """Wall time per lane of one 64-bit ``dr.gather`` from a cache-resident table (24 KB),
     with the thread count of the run: a dependent chain of 20 node fetches of 12 gathers
     each over 1M lanes, best of ``repeat``. The cheapest a gather gets on this machine, so
-    the bound of ``bound_rows`` is optimistic."""
+    the bound of ``add_bounds`` is optimistic."""
     import drjit as dr
+    import drjit.llvm as m
 
-    m = _llvm()
     nodes, lanes, steps = 256, 1 << 20, 20
     rng = np.random.default_rng(0)
     table = m.UInt64(rng.integers(0, 2**60, 12 * nodes, dtype=np.uint64))
@@ -247,12 +247,6 @@ def gather_ns(repeat: int = 3) -> float:
         _sync()
         best = min(best, time.perf_counter() - t0)
     return 1e9 * best / (lanes * steps * 12)
-
-
-def _llvm():
-    import drjit.llvm as m
-
-    return m
 
 
 def add_bounds(rows: list[dict], ns: float, width: int) -> None:

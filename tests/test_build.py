@@ -271,7 +271,7 @@ def test_costs_stay_consistent_through_the_rounds(dp: str) -> None:
     cfg = BuildConfig(dp=dp)
     p, i, _, nf = B._as_arrays(m, pos, idx)
     lo, hi = B.triangle_boxes(m, p, i, nf)
-    ctx = (cfg, B._Timer(), None, nf)
+    ctx = (cfg, B._Timer(), B.box_bounds(lo, hi), nf)
     report = {"decisions": []}
     tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, report)
     kept = np.asarray(tree.fields()[3]).copy()
@@ -381,7 +381,7 @@ def test_round_plan_is_each_level_filtered_by_leaf_count() -> None:
     pos, idx = random_soup(3000, seed=12)
     p, i, _, nf = B._as_arrays(m, pos, idx)
     lo, hi = B.triangle_boxes(m, p, i, nf)
-    ctx = (BuildConfig(), B._Timer(), None, nf)
+    ctx = (BuildConfig(), B._Timer(), B.box_bounds(lo, hi), nf)
     tree, _, _ = B._grow(m, (lo, hi, dr.arange(UInt32, nf)), ctx, {"decisions": []}, last=1)
     count = np.asarray(tree.fields()[2])
     full = [np.asarray(level) for level in depth_levels(tree)]
