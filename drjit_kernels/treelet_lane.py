@@ -16,8 +16,8 @@ gigabytes of scratch. Here each lane forms its treelet, runs the same DP with th
 * the DP keeps only the minimum cost of each subset, not the partition reaching it; the
   write-back (the optimal topology, top-down) runs only for improved treelets, in a
   symbolic ``if``: it reads the costs from a local array, finds the best partition of
-  each subset it visits again, and its ~60 writes go out as one kernel
-  (``backend.scatter_group``).
+  each subset it visits again, and writes its ~60 values into the treelet's row of one
+  buffer, which a small kernel outside the frozen function scatters into the tree.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import fmax, fmin, module_of, scatter_group
+from .backend import fmax, fmin, module_of
 from .fit import recost_expr
 from .treelet import partitions
 from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
@@ -197,7 +197,25 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
     return writes
 
 
-def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) -> Any:
+def _slots(n: int) -> tuple[int, int, int]:
+    """The layout of a treelet's row in the write-back buffer: the n - 1 internal node
+    ids, then the 2(n - 1) child values (2j + side), then the records of internal nodes
+    1 .. n - 2 (NODE_FLOATS words each, float bits). Returns (first child slot, first
+    record slot, row stride: a power of two, so the scatter kernel finds a slot's row
+    and place with a shift and a mask)."""
+    first_child = n - 1
+    first_record = first_child + 2 * (n - 1)
+    used = first_record + NODE_FLOATS * (n - 2)
+    return first_child, first_record, 1 << (used - 1).bit_length()
+
+
+def _slot_of(n: int, t: int, j: int, off: int) -> int:
+    """The slot of write ``(t, j, off)`` of ``_write_plan`` in a treelet's row."""
+    first_child, first_record, _ = _slots(n)
+    return first_child + 2 * j + off if t == 0 else first_record + NODE_FLOATS * (j - 1) + off
+
+
+def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, out: Any) -> tuple:
     m = module_of(roots)
     leaves, internal = _form(m, arrays, roots, n, ni)
     dp = _dp([read_nodes(m, arrays[1], x) for x in leaves], n, model, arrays[2])
@@ -207,38 +225,67 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple) 
     best = dp[0][(1 << n) - 1]
     rewrite = best < fresh
     root_cost = dr.select(rewrite, best, fresh)
-    types = [m.UInt32 if t == 0 else m.Float for t, _, _ in _write_plan(n)]
+    row = dr.arange(m.UInt32, dr.width(roots)) * _slots(n)[2]
 
     # The write-back runs in a symbolic ``if`` on ``rewrite``: packets with no improved
     # treelet skip it (most of them in later rounds), and its local arrays are real
     # per-lane memory only in a symbolic region (outside one, Dr.Jit emulates them with
-    # evaluated arrays).
-    def rebuild(_):
-        return tuple(_rebuild(roots, n, leaves, internal, dp))
+    # evaluated arrays). It fills the treelet's row of ``out`` (``_slots``).
+    def rebuild(row):
+        for j, node in enumerate(internal):
+            dr.scatter(out, node, row + j)
+        values = _rebuild(roots, n, leaves, internal, dp)
+        for (t, j, off), v in zip(_write_plan(n), values, strict=True):
+            bits = v if t == 0 else dr.reinterpret_array(m.UInt32, v)
+            dr.scatter(out, bits, row + _slot_of(n, t, j, off))
+        return ()
 
-    def keep(_):  # never scattered (the mask is ``rewrite``); same types as rebuild's
-        return tuple(dr.zeros(t, dr.width(roots)) for t in types)
-
-    values = list(dr.if_stmt((rewrite,), rewrite, rebuild, keep, label="trbvh_treelet_write"))
-    dr.eval(values, internal, rewrite, root_cost)
-    return values, internal, rewrite, root_cost
+    dr.if_stmt((row,), rewrite, rebuild, lambda row: (), label="trbvh_treelet_write")
+    dr.eval(out, rewrite, root_cost)
+    return out, rewrite, root_cost
 
 
 # Scatters stay outside the frozen function: inside it, the recording holds references
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
-def _scatter(arrays: list, roots: Any, out: tuple, tally: Any, everyone: Any) -> None:
-    # One kernel for the ~60 writes of the rewritten treelets, every root's refreshed
-    # cost and the count of rewritten treelets (a dr.count per level was two more
-    # launches): 4,326 -> 2,909 launches per conference build.
-    values, internal, rewrite, root_cost = out
-    writes = []
-    for (t, j, off), v in zip(_write_plan(len(internal) + 1), values, strict=True):
-        index = (2 if t == 0 else NODE_FLOATS) * internal[j] + off
-        writes.append((arrays[t], v, index, None, rewrite))
-    writes.append((arrays[1], root_cost, cost_index(roots)))
-    writes.append((tally, 1, 0, dr.ReduceOp.Add, rewrite))
-    scatter_group(writes, everyone, label="trbvh_treelet_scatter")
+def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int) -> None:
+    """The rows of the rewritten treelets into the tree, every root's refreshed cost and
+    the count of rewritten treelets, as one kernel (a dr.count per level was two more
+    launches). A lane per treelet loops over its row's writes; the others write their
+    root's cost and stop.
+
+    Why a row buffer and a loop rather than one value array per write: the ~60 scatters
+    of those arrays were traced again at every level, 0.22 ms each time (21 of
+    teapot-in-stadium's 84 ms pre-split build); the loop body is ~20 operations, traced
+    in 0.07 ms. A lane per slot traced in 0.05 ms but ran 64 lanes per treelet, most of
+    them masked off: its kernels took 33 ms per pre-split conference build against 20
+    for the per-write arrays and 13 for the loop (kernel history)."""
+    out, rewrite, root_cost = done
+    m = module_of(roots)
+    first_child, first_record, stride = _slots(n)
+    shift = stride.bit_length() - 1
+    n_child = 2 * (n - 1)
+    writes = n_child + NODE_FLOATS * (n - 2)
+    per_record = NODE_FLOATS.bit_length() - 1
+    row = dr.arange(m.UInt32, dr.width(roots)) << shift
+    child, rec = arrays[0], arrays[1]
+
+    def body(q):
+        first = q == 0
+        is_child = rewrite & (q < n_child)
+        is_record = rewrite & (q >= n_child)
+        word = dr.gather(m.UInt32, out, row + first_child + q, rewrite)
+        j = dr.select(is_child, q >> 1, 1 + ((q - n_child) >> per_record))
+        node = dr.gather(m.UInt32, out, row + j, rewrite)
+        dr.scatter(child, word, 2 * node + (q & 1), is_child)
+        value = dr.select(first, root_cost, dr.reinterpret_array(m.Float, word))
+        word_at = NODE_FLOATS * node + ((q - n_child) & (NODE_FLOATS - 1))
+        dr.scatter(rec, value, dr.select(first, cost_index(roots), word_at), is_record | first)
+        return (dr.select(rewrite, q + 1, writes),)
+
+    q = dr.zeros(m.UInt32, dr.width(roots))
+    dr.while_loop((q,), lambda q: q < writes, body, label="trbvh_treelet_scatter")
+    dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, rewrite, mode=dr.ReduceMode.Local)
     dr.eval(arrays, tally)
 
 
@@ -254,8 +301,10 @@ def restructure_lane(
     rounds' only refit: no other node's subtree changes)."""
     arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
-    out = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model)
-    _scatter(arrays, roots, out, tally, roots < tree.opaque(2 * tree.n))
+    # every slot the scatter reads is written first (rows of rewritten treelets)
+    out = dr.empty(tree.m.UInt32, _slots(n)[2] * dr.width(roots))
+    done = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model, out)
+    _scatter(arrays, roots, done, tally, n)
 
 
 def lane_root_costs(leaves: Any, cm: Any) -> Any:
