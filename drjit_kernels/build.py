@@ -424,7 +424,7 @@ def _finish(
     cfg, timer, bounds, nf = ctx
     ref_of = refs[2]
     report["sah"] = root_sah(tree)
-    out = collapse(tree, cfg.cost_model())
+    out = collapse(tree, cfg.cost_model(), cfg.freeze)
     tri_of = dr.gather(m.UInt32, ref_of, perm)
     ref_tri, first, count, verts = _refs(m, pos, idx, tri_of, out, split)
     timer.lap("collapse")

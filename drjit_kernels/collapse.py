@@ -14,9 +14,9 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import scatter_group
+from .backend import module_of, scatter_group
 from .layout import LEAF_BIT
-from .work_tree import CostModel, WorkTree, area, children_of, leaf_cost
+from .work_tree import CostModel, WorkTree, area, leaf_cost, read_nodes
 
 
 def leaf_choice(tree: WorkTree, cm: CostModel) -> Any:
@@ -33,13 +33,47 @@ def leaf_choice(tree: WorkTree, cm: CostModel) -> Any:
     return leaf
 
 
-def collapse(tree: WorkTree, cm: CostModel) -> dict:
+def _level(arrays: tuple, frontier: Any, k: Any, consts: Any, boxes: Any) -> tuple:
+    """One breadth-first level of the collapsed tree: for child ``k`` of frontier node
+    ``k // 2``, its reference (the next level's node id, or a leaf id with ``LEAF_BIT``),
+    its tree node, its box (6 floats at ``6k`` of ``boxes``) and whether it stays an
+    internal node. ``arrays`` = (child, node records, leaf choice) of the tree;
+    ``consts`` = (internal node count, first id of the next level, leaves so far).
+
+    Traced once and replayed (``_level_frozen``); ``collapse`` copies its outputs into
+    the flat arrays with three plain scatters. Traced at every level, its ~40 operations
+    and 14 grouped scatters into the flat arrays took ~0.25 ms per level, most of a small
+    scene's collapse (teapot-in-stadium: ~8 of 10 ms over 32 levels; now 5.5-6.6 ms
+    against 6.9-9.3, and conference 16-19 against 21, main-thread time of alternating
+    one-off runs)."""
+    child, rec, is_leaf_node = arrays
+    m = module_of(frontier)
+    ni, next_id, leaves = (dr.gather(m.UInt32, consts, m.UInt32(i)) for i in range(3))
+    kids = dr.gather(m.UInt32, child, 2 * dr.gather(m.UInt32, frontier, k >> 1) + (k & 1))
+    internal = kids < ni
+    final_int = internal & ~dr.gather(m.Bool, is_leaf_node, kids, internal)
+    int_rank = dr.prefix_sum(m.UInt32(final_int))
+    ref = dr.select(final_int, next_id + int_rank, LEAF_BIT | (leaves + k - int_rank))
+    lo, hi, _, _ = read_nodes(m, rec, kids)
+    writes = [(boxes, v, 6 * k + c) for c, v in enumerate([*lo, *hi])]
+    # An always-true per-lane mask that is not a Python number (a frozen function would
+    # replay a width baked into it): tree node ids are below 2 * ni + 1.
+    scatter_group(writes, kids < 2 * ni + 1, label="trbvh_collapse_boxes")
+    dr.eval(ref, kids, boxes, final_int)
+    return ref, kids, boxes, final_int
+
+
+_level_frozen = dr.freeze(_level, warn_after=1000)
+
+
+def collapse(tree: WorkTree, cm: CostModel, freeze: bool = True) -> dict:
     """Flat nodes, leaves and per-primitive leaf ids of the collapsed tree.
 
     Returns ``node_bounds``, ``node_child``, ``root``, ``leaf_of_prim`` (leaf id of each
     sorted primitive), ``slot_of_prim`` (its slot in its leaf's range), ``leaf_first`` /
     ``leaf_count`` (each leaf's slot range, duplicates of pre-split pieces included),
-    ``num_leaves`` and ``depth`` (levels of internal nodes).
+    ``num_leaves`` and ``depth`` (levels of internal nodes). ``freeze``: replay the
+    per-level kernel with ``dr.freeze`` (``_level``).
     """
     m, n, ni = tree.m, tree.n, tree.n_internal
     is_leaf_node = leaf_choice(tree, cm) if ni else None
@@ -67,26 +101,25 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
     # descend afterwards (its leaf id is in node_child), gathered once after the loop.
     slot_node = dr.empty(m.UInt32, 2 * cap)
     frontier, base, leaves, depth = m.UInt32([0]), 0, 0, 0
-    ni_ = tree.opaque(ni)
+    level = _level_frozen if freeze else _level
     while len(frontier) > 0:
         f = len(frontier)
+        # The level's scalars as one small array (opaque values: one kernel for all
+        # levels), and its widths through inputs (a frozen function replays its own
+        # allocations at their recorded sizes, docs/platform-findings.md).
+        consts = m.UInt32([ni, base + f, leaves])
         k = dr.arange(m.UInt32, 2 * f)
-        kids = children_of(tree, frontier)
-        internal = kids < ni_
-        base_, leaves_, next_ = tree.opaque(base), tree.opaque(leaves), tree.opaque(base + f)
-        final_int = internal & ~dr.gather(m.Bool, is_leaf_node, kids, internal)
-        int_rank = dr.prefix_sum(m.UInt32(final_int))
-        leaf_rank = k - int_rank
-        ref = dr.select(final_int, next_ + int_rank, LEAF_BIT | (leaves_ + leaf_rank))
-        writes = [(node_child, ref, 2 * base_ + k), (slot_node, kids, 2 * base_ + k)]
-        # Child k of frontier node k//2 goes to floats 12*(base + k//2) + 6*(k&1) = 12*base + 6k.
-        lo, hi, _, _ = tree.read(kids)
-        for c in range(3):
-            writes.append((node_bounds, lo[c], 12 * base_ + 6 * k + c))
-            writes.append((node_bounds, hi[c], 12 * base_ + 6 * k + 3 + c))
-        # A computed always-true mask (k < 2f <= 2n), from a cached opaque (no new memset)
-        scatter_group(writes, k < tree.opaque(2 * n), label="trbvh_collapse_level")
-        dr.eval(node_child, node_bounds, slot_node)
+        boxes = dr.empty(m.Float, 12 * f)  # every float written by the level
+        ref, kids, boxes, final_int = level(
+            (tree.child, tree.node, is_leaf_node), frontier, k, consts, boxes
+        )
+        # Contiguous plain scatters, one per target: child k of the level goes to slot
+        # 2 * base + k and its box to floats 12 * base + 6k .. +5.
+        first = tree.opaque(base)
+        dr.scatter(node_child, ref, 2 * first + k)
+        dr.scatter(slot_node, kids, 2 * first + k)
+        dr.scatter(node_bounds, boxes, 12 * first + dr.arange(m.UInt32, 12 * f))
+        dr.eval(node_child, slot_node, node_bounds)
         keep = dr.compress(final_int)
         n_int = len(keep)  # one read-back per level: the compress sizes say it all
         leaves += 2 * f - n_int
@@ -95,8 +128,7 @@ def collapse(tree: WorkTree, cm: CostModel) -> dict:
         if n_int == 0:
             break
         frontier = dr.gather(m.UInt32, kids, keep)
-    idx_c = dr.arange(m.UInt32, 2 * base)
-    refs = dr.gather(m.UInt32, node_child, idx_c)
+    refs = dr.gather(m.UInt32, node_child, dr.arange(m.UInt32, 2 * base))
     leaf_slot = dr.compress((refs & LEAF_BIT) != 0)
     # Leaf ids follow slot order (both are breadth first), so owners[j] is leaf j's.
     owners = dr.gather(m.UInt32, slot_node, leaf_slot)
