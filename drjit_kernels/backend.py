@@ -48,6 +48,18 @@ def module_named(name: str) -> ModuleType:
     return m
 
 
+def buffer(t: type, n: int) -> Any:
+    """An uninitialised, allocated array of ``n`` elements of type ``t``, for a frozen
+    function to scatter into. A plain ``dr.empty`` is an "undefined" literal until first
+    written, and a frozen function keys its recordings on such an input's size: it
+    re-traced at every new width (the lane DP ~70 times for one conference build, whose
+    first build then took 1.3 s instead of 0.3; measured with ``n_recordings``).
+    ``dr.make_opaque`` allocates it without a memset."""
+    out = dr.empty(t, n)
+    dr.make_opaque(out)
+    return out
+
+
 def concat(parts: list) -> Any:
     """Concatenate 1-D arrays of one type, with the offsets as opaque values.
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import module_of, scatter_group
+from .backend import buffer, module_of, scatter_group
 from .layout import LEAF_BIT
 from .work_tree import CostModel, WorkTree, area, leaf_cost, read_nodes
 
@@ -109,7 +109,7 @@ def collapse(tree: WorkTree, cm: CostModel, freeze: bool = True) -> dict:
         # allocations at their recorded sizes, docs/platform-findings.md).
         consts = m.UInt32([ni, base + f, leaves])
         k = dr.arange(m.UInt32, 2 * f)
-        boxes = dr.empty(m.Float, 12 * f)  # every float written by the level
+        boxes = buffer(m.Float, 12 * f)  # every float written by the level
         ref, kids, boxes, final_int = level(
             (tree.child, tree.node, is_leaf_node), frontier, k, consts, boxes
         )

@@ -26,7 +26,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import fmax, fmin, module_of
+from .backend import buffer, fmax, fmin, module_of
 from .fit import recost_expr
 from .treelet import partitions
 from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
@@ -315,7 +315,7 @@ def restructure_lane(
     arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
     # every slot the scatter reads is written first (rows of rewritten treelets)
-    out = dr.empty(tree.m.UInt32, _slots(n)[2] * dr.width(roots))
+    out = buffer(tree.m.UInt32, _slots(n)[2] * dr.width(roots))
     done = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model, out)
     _scatter(arrays, roots, done, tally, n)
 

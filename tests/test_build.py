@@ -116,6 +116,29 @@ def test_warp_and_lane_dp_build_identical_trees(case: str) -> None:
     assert any(" 0 treelets" not in d and "treelets rewritten" in d for d in decisions[0])
 
 
+def test_frozen_kernels_replay_at_new_widths() -> None:
+    """Each tree level calls the frozen kernels at a new width; they must replay, not
+    re-trace. A ``dr.empty`` buffer passed in made them re-record at every level (the
+    first build of a scene 3-7x slower), invisible in timings that repeat one scene."""
+    from trbvh.drjit_kernels import collapse, fit, split, treelet_lane
+
+    frozen = [
+        treelet_lane._frozen,
+        collapse._level_frozen,
+        fit._refit_frozen,
+        split._split_step_frozen,
+    ]
+    build(*random_soup(3000, seed=1), BuildConfig(split="on"))
+    before = [f.n_recordings for f in frozen]
+    for n in (5000, 9000):  # new sizes: every level has a width not seen before
+        build(*random_soup(n, seed=n), BuildConfig(split="on"))
+    # A level width may coincide with another input's size now and then, which changes
+    # the grouping of inputs by size and legitimately records once more; re-tracing at
+    # every level added 20-40 recordings per build.
+    grown = [f.n_recordings - b for f, b in zip(frozen, before, strict=True)]
+    assert max(grown) <= 2, grown
+
+
 def test_deterministic_across_runs_and_threads() -> None:
     pos, idx = random_soup(4000, seed=5)
     old = dr.thread_count()
