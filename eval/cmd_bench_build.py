@@ -14,7 +14,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-build", help="benchmark builds (Markdown table)")
     p.add_argument("paths", nargs="*", help="meshes/scenes or folders (default: built-in scenes)")
     p.add_argument("--vs-mitsuba", action="store_true", help="also time Mitsuba's Embree build")
-    p.add_argument("--repeat", type=int, default=2, help="builds per scene, best kept (>= 1)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=2,
+        help="builds per scene, best kept (>= 1); the first is also reported",
+    )
     add_build_options(p)
     p.set_defaults(func=run)
 
@@ -45,9 +50,10 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     items = _inputs(args.paths)
     for name, tris in tqdm(items, desc="bench-build", disable=None):
-        best = None
+        best, first_ms = None, None
         for _ in range(max(1, args.repeat)):
             bvh = build(tris.positions, tris.indices, cfg)
+            first_ms = bvh.report["build_ms"] if first_ms is None else first_ms
             if best is None or bvh.report["build_ms"] < best["build_ms"]:
                 best = bvh.report
         mi_ms = None
@@ -55,22 +61,25 @@ def run(args: argparse.Namespace) -> int:
             mi_ms = min(
                 mitsuba_build_ms(tris.positions, tris.indices) for _ in range(max(1, args.repeat))
             )
-        rows.append((name, best, mi_ms))
+        rows.append((name, best, first_ms, mi_ms))
     print(table(rows, args.vs_mitsuba))
     return 0
 
 
 def table(rows: list, vs: bool) -> str:
-    head = "| scene | triangles | ours ms |"
-    sep = "|---|---:|---:|"
+    """Rows of (name, best build's report, first build's ms, Mitsuba's best ms or None).
+    The first build of a scene is what a one-off render pays (in the first scene of a
+    process it also loads the kernel cache and records the frozen kernels)."""
+    head = "| scene | triangles | ours ms | ours first ms |"
+    sep = "|---|---:|---:|---:|"
     if vs:
         head += " Mitsuba (Embree) ms | ours / Mitsuba |"
         sep += "---:|---:|"
     head += " Mtris/s | SAH LBVH -> TRBVH |"
     sep += "---:|---|"
     lines = [head, sep]
-    for name, r, mi_ms in rows:
-        line = f"| {name} | {r['triangles']:,} | {r['build_ms']:.0f} |"
+    for name, r, first_ms, mi_ms in rows:
+        line = f"| {name} | {r['triangles']:,} | {r['build_ms']:.0f} | {first_ms:.0f} |"
         if vs:
             line += f" {mi_ms:.0f} | {r['build_ms'] / mi_ms:.2f} |"
         mtris = r["triangles"] / (1e3 * r["build_ms"])

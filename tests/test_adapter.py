@@ -190,6 +190,15 @@ def test_bench_split_on_builtin_scenes(capsys):
     assert len(row.strip("|").split("|")) == 13  # incl. the random-ray columns
 
 
+def test_bench_build_reports_first_and_best_builds(capsys):
+    assert cli.main(["bench-build", "--repeat", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "| ours ms | ours first ms |" in out
+    row = next(r for r in out.splitlines() if r.startswith("| terrain-spheres |"))
+    best, first = (float(x) for x in row.strip("|").split("|")[2:4])
+    assert 0 < best <= first
+
+
 def test_trace_cli_bad_input(tmp_path):
     write_ply(tmp_path / "m.ply")
     rays = np.zeros((4, 8), np.float32)
