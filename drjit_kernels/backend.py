@@ -6,6 +6,7 @@ same code runs on the CPU (LLVM) and on a GPU (CUDA).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from types import ModuleType
 from typing import Any
 
@@ -46,6 +47,23 @@ def module_named(name: str) -> ModuleType:
     else:
         raise ValueError(f"unknown Dr.Jit backend {name!r} (expected 'llvm' or 'cuda')")
     return m
+
+
+def frozen(fn: Callable) -> Any:
+    """``dr.freeze(fn)`` behind an entry point that references no global name.
+
+    A frozen function captures and traverses every global its own code names, at every
+    call, to notice when one changes: the lane DP's ~10 (helper functions, ``dr``) cost
+    ~35 us of its ~50 us per call (a one-off micro-benchmark: 51 us with 5 function
+    globals and ``dr``, 14 us with one), ~150 calls per small scene's build. ``fn`` must
+    therefore not depend on module state that changes: every kernel constant that can
+    change is an input. Replayed recordings are warned about past 1,000 (one per input
+    configuration is expected)."""
+
+    def entry(*args: Any, _fn: Callable = fn) -> Any:
+        return _fn(*args)
+
+    return dr.freeze(entry, warn_after=1000)
 
 
 def buffer(t: type, n: int) -> Any:

@@ -14,7 +14,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import buffer, module_of, scatter_group
+from .backend import buffer, frozen, module_of, scatter_group
 from .layout import LEAF_BIT
 from .work_tree import CostModel, WorkTree, area, leaf_cost, read_nodes
 
@@ -63,7 +63,7 @@ def _level(arrays: tuple, frontier: Any, k: Any, consts: Any, boxes: Any) -> tup
     return ref, kids, boxes, final_int
 
 
-_level_frozen = dr.freeze(_level, warn_after=1000)
+_level_frozen = frozen(_level)
 
 
 def collapse(tree: WorkTree, cm: CostModel, freeze: bool = True) -> dict:

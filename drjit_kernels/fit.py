@@ -10,7 +10,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import fmax, fmin, module_of
+from .backend import fmax, fmin, frozen, module_of
 from .work_tree import (
     CostModel,
     WorkTree,
@@ -44,7 +44,7 @@ def _refit_values(arrays: tuple, nodes: Any, model: tuple) -> tuple:
 
 
 # Launched once per tree level and round: freezing skips re-tracing it every time.
-_refit_frozen = dr.freeze(_refit_values, warn_after=1000)
+_refit_frozen = frozen(_refit_values)
 
 
 def fit_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) -> None:
@@ -79,7 +79,7 @@ def _recost_values(arrays: tuple, nodes: Any, model: tuple) -> Any:
     return cost
 
 
-_recost_frozen = dr.freeze(_recost_values, warn_after=1000)
+_recost_frozen = frozen(_recost_values)
 
 
 def recost_nodes(tree: WorkTree, nodes: Any, cm: CostModel, freeze: bool = True) -> None:

@@ -60,7 +60,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import concat, fmax, fmin, module_of
+from .backend import concat, fmax, fmin, frozen, module_of
 from .morton import BITS_PER_AXIS
 
 # Upper bound on splits of one triangle. Not in the paper: with the paper's priority a few
@@ -472,7 +472,7 @@ def _interleave(low: Any, high: Any) -> Any:
 
 # Frozen: the clipping kernel is ~3,000 operations, and tracing it again in Python at
 # every work-list iteration took about a third of the split stage (conference).
-_split_step_frozen = dr.freeze(_split_step, warn_after=1000)
+_split_step_frozen = frozen(_split_step)
 
 
 def presplit(

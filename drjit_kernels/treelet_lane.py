@@ -26,7 +26,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import buffer, fmax, fmin, module_of
+from .backend import buffer, fmax, fmin, frozen, module_of
 from .fit import recost_expr
 from .treelet import partitions
 from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
@@ -302,7 +302,7 @@ def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int) -> None:
     dr.eval(arrays, tally)
 
 
-_frozen = dr.freeze(_lane_restructure, warn_after=1000)
+_frozen = frozen(_lane_restructure)
 
 
 def restructure_lane(
