@@ -66,13 +66,25 @@ def frozen(fn: Callable) -> Any:
     return dr.freeze(entry, warn_after=1000)
 
 
+def scratch(t: type, n: int) -> Any:
+    """An uninitialised array of at least ``n`` elements of type ``t`` (``n`` rounded up
+    to a power of two) for a frozen function to scatter into and return, without a copy.
+
+    ``dr.empty`` is an "undefined" literal until first written, so the frozen function
+    allocates it itself; but it keys its recordings on the literal's size: an exact
+    size per tree level re-recorded the lane DP at every level (~70 times in one
+    conference build, whose first build took 1.3 s instead of 0.2). Callers therefore
+    size it once per round (its widest level), rounded up, so a new scene adds at most a
+    recording or two. An allocated buffer (``buffer``) replays at any size but is copied
+    inside the frozen function at every call (a Memcpy per level: 36 ms and +50 B/tri of
+    peak memory on kitchen; kernel history, ``n_recordings``)."""
+    return dr.empty(t, 1 << max(0, n - 1).bit_length())
+
+
 def buffer(t: type, n: int) -> Any:
-    """An uninitialised, allocated array of ``n`` elements of type ``t``, for a frozen
-    function to scatter into. A plain ``dr.empty`` is an "undefined" literal until first
-    written, and a frozen function keys its recordings on such an input's size: it
-    re-traced at every new width (the lane DP ~70 times for one conference build, whose
-    first build then took 1.3 s instead of 0.3; measured with ``n_recordings``).
-    ``dr.make_opaque`` allocates it without a memset."""
+    """An allocated, uninitialised array of ``n`` elements of type ``t`` (``dr.empty``
+    made opaque: no memset). A frozen function replays at any size of it (see
+    ``scratch``) but copies it before scattering into it: for small per-call buffers."""
     out = dr.empty(t, n)
     dr.make_opaque(out)
     return out

@@ -282,7 +282,9 @@ def optimise_rounds(
             report["rounds_run"] = rounds_run
             return True
         rewritten = dr.zeros(tree.m.UInt32, 1)
-        for roots in reversed(_round_plan(tree, gamma)):
+        plan = _round_plan(tree, gamma)
+        widest = max((len(roots) for roots in plan), default=0)
+        for roots in reversed(plan):
             # Only the roots need their cost refreshed: any other node has fewer than gamma
             # leaves, so no treelet root below it, and its subtree has not changed since
             # the fit or its last rewrite (as an internal node of a treelet above). The
@@ -290,7 +292,7 @@ def optimise_rounds(
             if len(roots):
                 if cfg.dp_mode() == "lane":
                     model = (cm.ci, cm.ct, cm.max_leaf)
-                    restructure_lane(tree, roots, cfg.treelet, model, rewritten, cfg.freeze)
+                    restructure_lane(tree, roots, cfg.treelet, model, rewritten, cfg.freeze, widest)
                 else:
                     recost_nodes(tree, roots, cm, cfg.freeze)
                     restructure(tree, roots, cfg.treelet, cm, rewritten)

@@ -26,7 +26,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import buffer, fmax, fmin, frozen, module_of
+from .backend import fmax, fmin, frozen, module_of, scratch
 from .fit import recost_expr
 from .treelet import partitions
 from .work_tree import NODE_FLOATS, area, cost_index, leaf_cost, read_nodes
@@ -306,17 +306,26 @@ _frozen = frozen(_lane_restructure)
 
 
 def restructure_lane(
-    tree: Any, roots: Any, n: int, model: tuple, tally: Any, freeze: bool = True
+    tree: Any,
+    roots: Any,
+    n: int,
+    model: tuple,
+    tally: Any,
+    freeze: bool = True,
+    widest: int = 0,
 ) -> None:
     """Restructure the treelets of ``roots`` (one lane each), adding how many were
     rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf). The
     roots' costs are refreshed from their children first, in the same kernel (the
-    rounds' only refit: no other node's subtree changes)."""
+    rounds' only refit: no other node's subtree changes). ``widest``: the most roots of
+    any level of this round; the write-back buffer is sized for it, so that every level
+    of a round replays one recording (``backend.scratch``)."""
     arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
     # every slot the scatter reads is written first (rows of rewritten treelets)
-    out = buffer(tree.m.UInt32, _slots(n)[2] * dr.width(roots))
+    out = scratch(tree.m.UInt32, _slots(n)[2] * max(widest, dr.width(roots)))
     done = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model, out)
+    del out  # the frozen function's buffer is the one in ``done``
     _scatter(arrays, roots, done, tally, n)
 
 

@@ -118,8 +118,9 @@ def test_warp_and_lane_dp_build_identical_trees(case: str) -> None:
 
 def test_frozen_kernels_replay_at_new_widths() -> None:
     """Each tree level calls the frozen kernels at a new width; they must replay, not
-    re-trace. A ``dr.empty`` buffer passed in made them re-record at every level (the
-    first build of a scene 3-7x slower), invisible in timings that repeat one scene."""
+    re-trace. An exact-size ``dr.empty`` buffer per level made them re-record at every
+    level (16+ recordings per build here; a first build of a scene 3-7x slower),
+    invisible in timings that repeat one scene."""
     from trbvh.drjit_kernels import collapse, fit, split, treelet_lane
 
     frozen = [
@@ -132,11 +133,11 @@ def test_frozen_kernels_replay_at_new_widths() -> None:
     before = [f.n_recordings for f in frozen]
     for n in (5000, 9000):  # new sizes: every level has a width not seen before
         build(*random_soup(n, seed=n), BuildConfig(split="on"))
-    # A level width may coincide with another input's size now and then, which changes
-    # the grouping of inputs by size and legitimately records once more; re-tracing at
-    # every level added 20-40 recordings per build.
+    # Legitimate new recordings: the lane DP's buffer comes in power-of-two sizes, one
+    # per round (backend.scratch), and a level width may coincide with another input's
+    # size, which changes how inputs group by size: at most a couple per build.
     grown = [f.n_recordings - b for f, b in zip(frozen, before, strict=True)]
-    assert max(grown) <= 2, grown
+    assert max(grown) <= 4, grown
 
 
 def test_deterministic_across_runs_and_threads() -> None:
