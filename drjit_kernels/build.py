@@ -276,6 +276,7 @@ def optimise_rounds(
     gamma = cfg.treelet << first
     rounds_run = report.get("rounds_run", 0)
     prev = root_sah(tree)
+    widest = 0
     for r in range(first, cfg.rounds if last is None else min(last, cfg.rounds)):
         if gamma > n_total:
             decisions.append(f"round {r + 1} skipped: gamma={gamma} exceeds {n_total} triangles")
@@ -283,7 +284,9 @@ def optimise_rounds(
             return True
         rewritten = dr.zeros(tree.m.UInt32, 1)
         plan = _round_plan(tree, gamma)
-        widest = max((len(roots) for roots in plan), default=0)
+        # The widest level so far, not this round's: later rounds have fewer roots, and
+        # one size for all rounds lets them replay the lane DP's first recording.
+        widest = max([widest, *(len(roots) for roots in plan)])
         for roots in reversed(plan):
             # Only the roots need their cost refreshed: any other node has fewer than gamma
             # leaves, so no treelet root below it, and its subtree has not changed since

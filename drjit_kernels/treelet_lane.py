@@ -318,8 +318,8 @@ def restructure_lane(
     rewritten to ``tally`` (a 1-element UInt32). ``model`` = (ci, ct, max_leaf). The
     roots' costs are refreshed from their children first, in the same kernel (the
     rounds' only refit: no other node's subtree changes). ``widest``: the most roots of
-    any level of this round; the write-back buffer is sized for it, so that every level
-    of a round replays one recording (``backend.scratch``)."""
+    any level so far; the write-back buffer is sized for it, so that every level of
+    every round replays one recording (``backend.scratch``)."""
     arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
     # every slot the scatter reads is written first (rows of rewritten treelets)
