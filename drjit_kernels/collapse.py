@@ -100,7 +100,8 @@ def collapse(tree: WorkTree, cm: CostModel, freeze: bool = True) -> dict:
     # The tree node behind each child slot: for the leaf slots, the collapsed subtree to
     # descend afterwards (its leaf id is in node_child), gathered once after the loop.
     slot_node = dr.empty(m.UInt32, 2 * cap)
-    frontier, base, leaves, depth = m.UInt32([0]), 0, 0, 0
+    # the root as an evaluated array, not a literal (see work_tree.depth_levels)
+    frontier, base, leaves, depth = dr.opaque(m.UInt32, 0, 1), 0, 0, 0
     level = _level_frozen if freeze else _level
     while len(frontier) > 0:
         f = len(frontier)

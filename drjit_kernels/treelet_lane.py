@@ -261,11 +261,12 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, 
 # Scatters stay outside the frozen function: inside it, the recording holds references
 # to the tree arrays, so scattering into them would copy all of them at every level
 # (measured: freezing the scatters too makes the conference build 1.8x slower).
-def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int) -> None:
+def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int, padded: bool) -> None:
     """The rows of the rewritten treelets into the tree, every root's refreshed cost and
     the count of rewritten treelets, as one kernel (a dr.count per level was two more
     launches). A lane per treelet loops over its row's writes; the others write their
-    root's cost and stop.
+    root's cost and stop. ``padded``: a single treelet on two lanes (``restructure_lane``),
+    whose second lane writes nothing.
 
     Why a row buffer and a loop rather than one value array per write: the ~60 scatters
     of those arrays were traced again at every level, 0.22 ms each time (21 of
@@ -275,6 +276,10 @@ def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int) -> None:
     for the per-write arrays and 13 for the loop (kernel history)."""
     out, rewrite, root_cost = done
     m = module_of(roots)
+    q = dr.zeros(m.UInt32, dr.width(roots))  # the loop's counter; past the end: done
+    if padded:  # (only then: a mask with the width in it would compile a kernel per width)
+        second = dr.arange(m.UInt32, 2) == 1
+        rewrite &= ~second
     first_child, first_record, stride = _slots(n)
     shift = stride.bit_length() - 1
     n_child = 2 * (n - 1)
@@ -296,7 +301,8 @@ def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int) -> None:
         dr.scatter(rec, value, dr.select(first, cost_index(roots), word_at), is_record | first)
         return (dr.select(rewrite, q + 1, writes),)
 
-    q = dr.zeros(m.UInt32, dr.width(roots))
+    if padded:
+        q = dr.select(second, writes, q)
     dr.while_loop((q,), lambda q: q < writes, body, label="trbvh_treelet_scatter")
     dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, rewrite, mode=dr.ReduceMode.Local)
     dr.eval(arrays, tally)
@@ -322,11 +328,17 @@ def restructure_lane(
     every round replays one recording (``backend.scratch``)."""
     arrays = [tree.child, tree.node, tree.area_scale]
     fn = _frozen if freeze else _lane_restructure
+    padded = dr.width(roots) == 1
+    if padded:
+        # dr.freeze records a width-1 input as a configuration of its own (one more
+        # ~9 ms trace of this kernel per process): a single treelet runs on two lanes
+        # instead, and only the first one's results are written.
+        roots = dr.gather(tree.m.UInt32, roots, dr.arange(tree.m.UInt32, 2) & 0)
     # every slot the scatter reads is written first (rows of rewritten treelets)
     out = scratch(tree.m.UInt32, _slots(n)[2] * max(widest, dr.width(roots)))
     done = fn(tuple(arrays), roots, n, tree.opaque(tree.n_internal), model, out)
     del out  # the frozen function's buffer is the one in ``done``
-    _scatter(arrays, roots, done, tally, n)
+    _scatter(arrays, roots, done, tally, n, padded)
 
 
 def lane_root_costs(leaves: Any, cm: Any) -> Any:

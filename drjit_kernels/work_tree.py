@@ -167,7 +167,9 @@ def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
     m, ni = tree.m, tree.n_internal
     if ni == 0 or tree.n < min_count:  # the root holds all n leaves
         return []
-    frontier = m.UInt32([0])
+    # The root as an evaluated array, not a literal: frozen kernels given a literal record
+    # a configuration of their own with the value baked in (a new kernel to compile).
+    frontier = dr.opaque(m.UInt32, 0, 1)
     levels = []
     while len(frontier) > 0:
         levels.append(frontier)
