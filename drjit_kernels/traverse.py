@@ -67,7 +67,9 @@ STACK_SIZE = 128
 # any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
 # "select" (gather all six planes, then select); leaves: leaves per while-while round,
-# "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept).
+# "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept);
+# root: "gather" (the root visited like any node) or "broadcast" (its loads from a
+# literal address, ``_root_visit``; README lever table: not kept).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -77,6 +79,7 @@ OPTS = {
     "any_order": "leaves",
     "planes": "octant",
     "leaves": "1",
+    "root": "gather",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -540,6 +543,12 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """Test the ``w`` child boxes of wide ``node``: (hit, tnear) per slot."""
     if OPTS["planes"] == "octant":
         return _wide_boxes_octant(T, box, ray, node, tmax, w, active)
+    return _wide_boxes_all(T, box, ray, node, tmax, w, active)
+
+
+def _wide_boxes_all(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
+    """``_wide_boxes`` gathering all six planes of each slot, then picking near and far
+    per lane: the form whose addresses do not depend on the ray (see ``_root_visit``)."""
     planes = []  # planes[p][slot]
     for p in range(6):
         vals = []
@@ -653,26 +662,32 @@ def _wide_types(wb, o) -> _Types:
     return T
 
 
-def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node):
+def _node_step(
+    T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node, root: bool = False
+):
     """One wide node visit of lanes ``in_node``; ``st`` = [cur, sp, stack, tc, te, t, nn,
     nb], updated in place. A lane that reaches a leaf loads its triangle range and pops
-    its next node in the same step."""
+    its next node in the same step. ``root``: every lane of ``in_node`` is at the root
+    (``_root_visit``), whose loads then use a literal address."""
     from .wide import EMPTY
 
     cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
     inner = in_node & ((cur & LEAF_BIT) == 0)
+    node, fetch = (T.UInt32(0), True) if root else (cur, inner)
     if wd.nq is not None:
-        hits, tns = _wide_boxes_q(T, wd.nq, ray, cur, t, w, inner)
+        hits, tns = _wide_boxes_q(T, wd.nq, ray, node, t, w, fetch)
+    elif root:
+        hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)
     else:
-        hits, tns = _wide_boxes(T, wd.box, ray, cur, t, w, inner)
+        hits, tns = _wide_boxes(T, wd.box, ray, node, t, w, fetch)
     if OPTS["child64"] != "0":
         kids = []
         for j in range(w // 2):
-            pair = dr.gather(T.UInt64, wd.child64, (w // 2) * cur + j, inner)
+            pair = dr.gather(T.UInt64, wd.child64, (w // 2) * node + j, fetch)
             kids += [T.UInt32(pair & 0xFFFFFFFF), T.UInt32(pair >> 32)]
     else:
-        kids = [dr.gather(T.UInt32, wd.child, w * cur + j, inner) for j in range(w)]
+        kids = [dr.gather(T.UInt32, wd.child, w * node + j, fetch) for j in range(w)]
     hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
     if counters:
         nn = dr.select(inner, nn + 1, nn)
@@ -774,6 +789,32 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 
 
+def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -> None:
+    """The first node step of lanes still at the root (wide node 0), in a symbolic ``if``
+    that packets skip once past it; ``st`` as in ``_leaf_rounds``, updated in place.
+
+    Why a step of its own: every lane of a packet starts at the root, so its 14 loads
+    can use a literal address, which the LLVM backend turns into broadcast loads instead
+    of 16-lane gathers (2M lanes x 12 loads: 0.53 against 4.5 ms). Rays that miss the
+    scene, one root visit each, went from 117 to 163-185 Mrays/s (museum-composite), but
+    on the benchmark's rays the change stayed within run-to-run noise (README lever
+    table), so it is a switch (``OPTS["root"] = "broadcast"``), off by default."""
+    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+
+    def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
+        s = [cur, sp, stack, tc, te, t, nn, nb]
+        _node_step(T, wd, ray, s, counters, cur == 0, root=True)
+        return (*s, ni + 1 if counters else ni)
+
+    def skip(cur, sp, stack, tc, te, t, nn, nb, ni):
+        return cur, sp, stack, tc, te, t, nn, nb, ni
+
+    cur, sp, stack, tc, te, t, nn, nb, ni = dr.if_stmt(
+        (cur, sp, stack, tc, te, t, nn, nb, ni), cur == 0, visit, skip, label="trbvh_root"
+    )
+    st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
+
+
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
@@ -812,6 +853,8 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
 
     def body_ww(*st):
         st = list(st)
+        if OPTS["root"] == "broadcast":
+            _root_visit(T, wd, ray, st, counters)
         _leaf_rounds(T, wd, ray, st, any_hit, counters)
         return tuple(st)
 

@@ -161,6 +161,29 @@ def test_persistent_lanes_match_plain_loop(n_rays, monkeypatch):
     assert not pers[1][~active].any() and not pers[0][4][~active].any()
 
 
+@pytest.mark.parametrize("n_rays", [1, 37, 5000])
+def test_root_visit_with_broadcast_loads_matches(n_rays, monkeypatch):
+    """The ``root=broadcast`` switch (the root's loads from a literal address) gives the
+    same hits and counters as visiting the root like any node, also with invalid and
+    inactive lanes (their packets take both branches of the root step)."""
+    rng = np.random.default_rng(n_rays + 1)
+    pos, idx = soup(rng, 600)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4)
+    rays, active = _persistent_case(rng, n_rays)
+    out = {}
+    for root in ("gather", "broadcast"):
+        _opts(monkeypatch, root=root, persistent="0")
+        o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+        d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+        args = (wb, o, d, Float(rays[:, 6]), Float(rays[:, 7]))
+        h = traverse.intersect(*args, counters=True, active=Bool(active))
+        occ, nodes, tris = traverse.occluded(*args, counters=True, active=Bool(active))
+        out[root] = [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "nodes", "tris")]
+        out[root] += [occ.numpy(), nodes.numpy(), tris.numpy()]
+    for a, b in zip(out["gather"], out["broadcast"], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
 def test_persistent_rule(monkeypatch):
     rng = np.random.default_rng(3)
     pos, idx = soup(rng, 50)
