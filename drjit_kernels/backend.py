@@ -74,10 +74,11 @@ def scratch(t: type, n: int) -> Any:
     allocates it itself; but it keys its recordings on the literal's size: an exact
     size per tree level re-recorded the lane DP at every level (~70 times in one
     conference build, whose first build took 1.3 s instead of 0.2). Callers therefore
-    size it once per round (its widest level), rounded up, so a new scene adds at most a
-    recording or two. An allocated buffer (``buffer``) replays at any size but is copied
-    inside the frozen function at every call (a Memcpy per level: 36 ms and +50 B/tri of
-    peak memory on kitchen; kernel history, ``n_recordings``)."""
+    size it for the widest call so far (the lane DP: the widest tree level of the build),
+    rounded up, so a new scene adds at most a recording or two. An allocated buffer
+    (``buffer``) replays at any size but is copied inside the frozen function at every
+    call (a Memcpy per level: 36 ms and +50 B/tri of peak memory on kitchen; kernel
+    history, ``n_recordings``)."""
     return dr.empty(t, 1 << max(0, n - 1).bit_length())
 
 

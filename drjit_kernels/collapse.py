@@ -16,7 +16,7 @@ import drjit as dr
 
 from .backend import buffer, frozen, module_of, scatter_group
 from .layout import LEAF_BIT
-from .work_tree import CostModel, WorkTree, area, leaf_cost, read_nodes
+from .work_tree import CostModel, WorkTree, area, children_of, leaf_cost, read_nodes
 
 
 def leaf_choice(tree: WorkTree, cm: CostModel) -> Any:
@@ -49,16 +49,16 @@ def _level(arrays: tuple, frontier: Any, k: Any, consts: Any, boxes: Any) -> tup
     child, rec, is_leaf_node = arrays
     m = module_of(frontier)
     ni, next_id, leaves = (dr.gather(m.UInt32, consts, m.UInt32(i)) for i in range(3))
-    kids = dr.gather(m.UInt32, child, 2 * dr.gather(m.UInt32, frontier, k >> 1) + (k & 1))
+    kids = children_of(child, frontier, k)
     internal = kids < ni
     final_int = internal & ~dr.gather(m.Bool, is_leaf_node, kids, internal)
     int_rank = dr.prefix_sum(m.UInt32(final_int))
     ref = dr.select(final_int, next_id + int_rank, LEAF_BIT | (leaves + k - int_rank))
     lo, hi, _, _ = read_nodes(m, rec, kids)
     writes = [(boxes, v, 6 * k + c) for c, v in enumerate([*lo, *hi])]
-    # An always-true per-lane mask that is not a Python number (a frozen function would
-    # replay a width baked into it): tree node ids are below 2 * ni + 1.
-    scatter_group(writes, kids < 2 * ni + 1, label="trbvh_collapse_boxes")
+    # An always-true per-lane mask (no node id is 0xFFFFFFFF), as in scatter_records: with
+    # a literal True the group would run in evaluated mode, a kernel per scatter.
+    scatter_group(writes, kids != 0xFFFFFFFF, label="trbvh_collapse_boxes")
     dr.eval(ref, kids, boxes, final_int)
     return ref, kids, boxes, final_int
 

@@ -165,32 +165,18 @@ def _union(leaf_data: list, s: Any) -> tuple[list, list, Any]:
     return lo, hi, count
 
 
-def _write_plan(n: int) -> list:
-    """Where each write-back value goes, in the order ``_rebuild`` produces them: (tree
-    array, treelet internal node j, offset), the array 0 = ``child`` (index 2 * node +
-    offset: the node's two children) or 1 = the node records (index NODE_FLOATS * node +
-    offset: the whole record). The treelet root keeps its box and count; its cost is the
-    refreshed root cost ``_scatter`` writes for every treelet. The indices are made in
-    the scatter's kernel from the n - 1 internal node ids: as evaluated outputs of the
-    DP kernel, one per value, they took ~40 B/triangle at the widest level."""
-    plan = []
-    for j in range(n - 1):
-        plan += [(0, j, 0), (0, j, 1)]
-        if j > 0:
-            plan += [(1, j, k) for k in range(NODE_FLOATS)]
-    return plan
-
-
-def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> list:
-    """The optimal topology, top-down from the root subset: the value of each write, in
-    ``_write_plan`` order."""
+def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> tuple:
+    """The optimal topology, top-down from the root subset, in the order of a row of the
+    write-back buffer (``_slots``): the 2(n - 1) children of internal nodes 0 .. n - 2
+    (``2j + side``), and the records of internal nodes 1 .. n - 2 (the root keeps its box
+    and count; ``_scatter`` writes its refreshed cost for every treelet)."""
     copt, leaf_data, root_split = dp
     size = 1 << n
     m = module_of(roots)
     copt_at = _as_local(copt, roots)
     slot_set = [(roots & 0) + (size - 1)] + [roots & 0 for _ in range(n - 2)]
     nxt = (roots & 0) + 1
-    writes = []
+    children, records = [], []
     for j in range(n - 1):
         s = slot_set[j]
         # the root subset's partition comes from the DP (tracked there for it alone)
@@ -201,13 +187,13 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> lis
             as_node = _chain(internal, nxt)  # nxt is in 1 .. n-2 wherever it is used
             for k in range(1, n - 1):
                 slot_set[k] = dr.select(~single & (nxt == k), sub, slot_set[k])
-            writes.append(dr.select(single, as_leaf, as_node))
+            children.append(dr.select(single, as_leaf, as_node))
             nxt = dr.select(single, nxt, nxt + 1)
         if j > 0:
             lo, hi, count = _union(leaf_data, s)
-            bits = dr.reinterpret_array(m.Float, count)
-            writes += [*lo, *hi, bits, copt_at[s]]
-    return writes
+            box = [dr.reinterpret_array(m.UInt32, x) for x in (*lo, *hi)]
+            records += [*box, count, dr.reinterpret_array(m.UInt32, copt_at[s])]
+    return children, records
 
 
 def _slots(n: int) -> tuple[int, int, int]:
@@ -220,12 +206,6 @@ def _slots(n: int) -> tuple[int, int, int]:
     first_record = first_child + 2 * (n - 1)
     used = first_record + NODE_FLOATS * (n - 2)
     return first_child, first_record, 1 << (used - 1).bit_length()
-
-
-def _slot_of(n: int, t: int, j: int, off: int) -> int:
-    """The slot of write ``(t, j, off)`` of ``_write_plan`` in a treelet's row."""
-    first_child, first_record, _ = _slots(n)
-    return first_child + 2 * j + off if t == 0 else first_record + NODE_FLOATS * (j - 1) + off
 
 
 def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, out: Any) -> tuple:
@@ -245,12 +225,9 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, 
     # per-lane memory only in a symbolic region (outside one, Dr.Jit emulates them with
     # evaluated arrays). It fills the treelet's row of ``out`` (``_slots``).
     def rebuild(row):
-        for j, node in enumerate(internal):
-            dr.scatter(out, node, row + j)
-        values = _rebuild(roots, n, leaves, internal, dp)
-        for (t, j, off), v in zip(_write_plan(n), values, strict=True):
-            bits = v if t == 0 else dr.reinterpret_array(m.UInt32, v)
-            dr.scatter(out, bits, row + _slot_of(n, t, j, off))
+        children, records = _rebuild(roots, n, leaves, internal, dp)
+        for f, word in enumerate([*internal, *children, *records]):  # the row, in order
+            dr.scatter(out, word, row + f)
         return ()
 
     dr.if_stmt((row,), rewrite, rebuild, lambda row: (), label="trbvh_treelet_write")

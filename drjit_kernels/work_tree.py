@@ -24,7 +24,7 @@ from typing import Any
 
 import drjit as dr
 
-from .backend import fmax, scatter_group
+from .backend import fmax, module_of, scatter_group
 
 
 @dataclass
@@ -146,12 +146,14 @@ def area_scale_for(extent: float) -> float:
     return 2.0 ** min(max(50 - math.frexp(extent)[1], -100), 100)
 
 
-def children_of(tree: WorkTree, nodes: Any) -> Any:
-    """Both children of each internal node, interleaved: ``[l0, r0, l1, r1, ...]``."""
-    k = dr.arange(tree.m.UInt32, 2 * dr.width(nodes))
-    return dr.gather(
-        tree.m.UInt32, tree.child, 2 * dr.gather(tree.m.UInt32, nodes, k // 2) + (k & 1)
-    )
+def children_of(child: Any, nodes: Any, k: Any = None) -> Any:
+    """Both children of each internal node, interleaved: ``[l0, r0, l1, r1, ...]``, from a
+    tree's ``child`` array. ``k``: ``arange(2 * len(nodes))``, to pass in from outside a
+    frozen function (made inside, its width would be the recorded one)."""
+    m = module_of(nodes)
+    if k is None:
+        k = dr.arange(m.UInt32, 2 * dr.width(nodes))
+    return dr.gather(m.UInt32, child, 2 * dr.gather(m.UInt32, nodes, k >> 1) + (k & 1))
 
 
 def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
@@ -173,7 +175,7 @@ def depth_levels(tree: WorkTree, min_count: int = 0) -> list:
     levels = []
     while len(frontier) > 0:
         levels.append(frontier)
-        kids = children_of(tree, frontier)
+        kids = children_of(tree.child, frontier)
         go = kids < tree.opaque(ni)
         if min_count > 0:
             go &= tree.count(kids) >= tree.opaque(min_count)
