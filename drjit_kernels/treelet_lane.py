@@ -197,16 +197,15 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> tup
 
 
 def _slots(n: int) -> tuple[int, int, int]:
-    """The layout of a treelet's row in the write-back buffer: the records of internal
-    nodes 1 .. n - 2 first (NODE_FLOATS words each, float bits; at multiples of 8, so
-    ``_scatter`` reads each as two 4-word packets), then the n - 1 internal node ids,
-    then the 2(n - 1) child values (``2j + side``, from an even offset: one 2-word
-    packet per node). Returns (first id slot, first child slot, row stride: a power of
-    two, so each row starts on a packet boundary)."""
-    first_id = NODE_FLOATS * (n - 2)
-    first_child = (first_id + n - 1 + 1) & ~1
-    used = first_child + 2 * (n - 1)
-    return first_id, first_child, 1 << (used - 1).bit_length()
+    """The layout of a treelet's row in the write-back buffer: the n - 1 internal node
+    ids, then the 2(n - 1) child values (2j + side), then the records of internal nodes
+    1 .. n - 2 (NODE_FLOATS words each, float bits). Returns (first child slot, first
+    record slot, row stride: a power of two, so the scatter kernel finds a slot's row
+    and place with a shift and a mask)."""
+    first_child = n - 1
+    first_record = first_child + 2 * (n - 1)
+    used = first_record + NODE_FLOATS * (n - 2)
+    return first_child, first_record, 1 << (used - 1).bit_length()
 
 
 def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, out: Any) -> tuple:
@@ -227,11 +226,8 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, 
     # evaluated arrays). It fills the treelet's row of ``out`` (``_slots``).
     def rebuild(row):
         children, records = _rebuild(roots, n, leaves, internal, dp)
-        first_id, first_child, _ = _slots(n)
-        words = [(0, records), (first_id, internal), (first_child, children)]
-        for start, values in words:  # the row, in order
-            for f, word in enumerate(values):
-                dr.scatter(out, word, row + start + f)
+        for f, word in enumerate([*internal, *children, *records]):  # the row, in order
+            dr.scatter(out, word, row + f)
         return ()
 
     dr.if_stmt((row,), rewrite, rebuild, lambda row: (), label="trbvh_treelet_write")
@@ -245,49 +241,46 @@ def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, 
 def _scatter(arrays: list, roots: Any, done: tuple, tally: Any, n: int, padded: bool) -> None:
     """The rows of the rewritten treelets into the tree, every root's refreshed cost and
     the count of rewritten treelets, as one kernel (a dr.count per level was two more
-    launches). A lane per treelet loops over the n - 1 internal nodes of its row, each
-    trip a node's two children and its record as packets (``_slots``); the others write
-    their root's cost and stop. ``padded``: a single treelet on two lanes
-    (``restructure_lane``), whose second lane writes nothing.
+    launches). A lane per treelet loops over its row's writes; the others write their
+    root's cost and stop. ``padded``: a single treelet on two lanes (``restructure_lane``),
+    whose second lane writes nothing.
 
     Why a row buffer and a loop rather than one value array per write: the ~60 scatters
     of those arrays were traced again at every level, 0.22 ms each time (21 of
-    teapot-in-stadium's 84 ms pre-split build); the loop body is traced in ~0.07 ms.
-    Why a trip per node rather than per word: a packet runs as many trips as its
-    busiest lane, and one word per trip was 52 trips for n = 7 (teapot-in-stadium:
-    3.3 of its 42 ms of kernel time)."""
+    teapot-in-stadium's 84 ms pre-split build); the loop body is ~20 operations, traced
+    in 0.07 ms. A lane per slot traced in 0.05 ms but ran 64 lanes per treelet, most of
+    them masked off: its kernels took 33 ms per pre-split conference build against 20
+    for the per-write arrays and 13 for the loop (kernel history)."""
     out, rewrite, root_cost = done
     m = module_of(roots)
     q = dr.zeros(m.UInt32, dr.width(roots))  # the loop's counter; past the end: done
     if padded:  # (only then: a mask with the width in it would compile a kernel per width)
         second = dr.arange(m.UInt32, 2) == 1
         rewrite &= ~second
-    first_id, first_child, stride = _slots(n)
+    first_child, first_record, stride = _slots(n)
     shift = stride.bit_length() - 1
-    trips = n - 1
+    n_child = 2 * (n - 1)
+    writes = n_child + NODE_FLOATS * (n - 2)
+    per_record = NODE_FLOATS.bit_length() - 1
     row = dr.arange(m.UInt32, dr.width(roots)) << shift
     child, rec = arrays[0], arrays[1]
 
     def body(q):
         first = q == 0
-        node = dr.gather(m.UInt32, out, row + first_id + q, rewrite)
-        pair = dr.gather(m.Array2u, out, ((row + first_child) >> 1) + q, rewrite)
-        dr.scatter(child, pair, node, rewrite)
-        # internal node 0 is the root: its box and count stay, only its cost is new
-        has_record = rewrite & ~first
-        words = (row >> 2) + 2 * (q - 1)
-        halves = [
-            dr.reinterpret_array(m.Array4f, dr.gather(m.Array4u, out, words + h, has_record))
-            for h in (0, 1)
-        ]
-        dr.scatter(rec, halves[0], 2 * node, has_record)
-        dr.scatter(rec, halves[1], 2 * node + 1, has_record)
-        dr.scatter(rec, root_cost, cost_index(roots), first)
-        return (dr.select(rewrite, q + 1, trips),)
+        is_child = rewrite & (q < n_child)
+        is_record = rewrite & (q >= n_child)
+        word = dr.gather(m.UInt32, out, row + first_child + q, rewrite)
+        j = dr.select(is_child, q >> 1, 1 + ((q - n_child) >> per_record))
+        node = dr.gather(m.UInt32, out, row + j, rewrite)
+        dr.scatter(child, word, 2 * node + (q & 1), is_child)
+        value = dr.select(first, root_cost, dr.reinterpret_array(m.Float, word))
+        word_at = NODE_FLOATS * node + ((q - n_child) & (NODE_FLOATS - 1))
+        dr.scatter(rec, value, dr.select(first, cost_index(roots), word_at), is_record | first)
+        return (dr.select(rewrite, q + 1, writes),)
 
     if padded:
-        q = dr.select(second, trips, q)
-    dr.while_loop((q,), lambda q: q < trips, body, label="trbvh_treelet_scatter")
+        q = dr.select(second, writes, q)
+    dr.while_loop((q,), lambda q: q < writes, body, label="trbvh_treelet_scatter")
     dr.scatter_reduce(dr.ReduceOp.Add, tally, 1, 0, rewrite, mode=dr.ReduceMode.Local)
     dr.eval(arrays, tally)
 
