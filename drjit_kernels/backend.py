@@ -91,26 +91,6 @@ def buffer(t: type, n: int) -> Any:
     return out
 
 
-def concat(parts: list) -> Any:
-    """Concatenate 1-D arrays of one type, with the offsets as opaque values.
-
-    ``dr.concat`` bakes the offsets into its kernels as literals, so every new input
-    size compiles new kernels; here one set of kernels serves all sizes.
-    """
-    parts = [p for p in parts if dr.width(p)]
-    if len(parts) == 1:
-        return parts[0]
-    t = type(parts[0])
-    m = module_of(parts[0])
-    out = dr.empty(t, sum(dr.width(p) for p in parts))  # every element written below
-    offset = 0
-    for p in parts:
-        dr.scatter(out, p, dr.arange(m.UInt32, dr.width(p)) + dr.opaque(m.UInt32, offset))
-        offset += dr.width(p)
-    dr.eval(out)
-    return out
-
-
 def scatter_group(writes: list, mask: Any, label: str = "trbvh_scatters") -> None:
     """The scatters ``writes`` where ``mask``, as one kernel (the caller evaluates the
     targets). Each write is ``(target, value, index)``, optionally followed by ``op`` (a

@@ -60,7 +60,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
-from .backend import concat, fmax, fmin, frozen, module_of
+from .backend import fmax, fmin, frozen, module_of, scatter_group
 from .morton import BITS_PER_AXIS
 
 # Upper bound on splits of one triangle. Not in the paper: with the paper's priority a few
@@ -511,27 +511,42 @@ def presplit(
     s, d, s_sum, rounds_run = _splits(m, p, s_max, bisection_rounds, max_splits)
     dr.eval(s)
 
-    out_lo = [[] for _ in range(3)]
-    out_hi = [[] for _ in range(3)]
-    out_tri = []
+    # Unsplit triangles first, then the pieces in the order they finish. Every piece
+    # lands at a running offset of buffers sized for the most references splitting can
+    # make (F - split + s_sum + split = F + s_sum; smaller only where a piece crosses no
+    # plane), each emit one grouped scatter: as lists concatenated at the end, the 7
+    # arrays of ~9 parts were ~63 scatter kernels (teapot-in-stadium: 193 launches for the
+    # stage's ~3 ms of kernels).
+    cap = nf + s_sum
+    out_lo = [dr.empty(m.Float, cap) for _ in range(3)]
+    out_hi = [dr.empty(m.Float, cap) for _ in range(3)]
+    out_tri = dr.empty(m.UInt32, cap)
+    filled = 0
 
     def emit(ids: Any, blo: list, bhi: list, tri: Any) -> None:
-        if dr.width(ids) == 0:
+        nonlocal filled
+        n = dr.width(ids)
+        if n == 0:
             return
-        for k in range(3):
-            out_lo[k].append(dr.gather(m.Float, blo[k], ids))
-            out_hi[k].append(dr.gather(m.Float, bhi[k], ids))
-        out_tri.append(dr.gather(m.UInt32, tri, ids))
+        at = dr.arange(m.UInt32, n) + dr.opaque(m.UInt32, filled)
+        writes = [(out_lo[k], dr.gather(m.Float, blo[k], ids), at) for k in range(3)]
+        writes += [(out_hi[k], dr.gather(m.Float, bhi[k], ids), at) for k in range(3)]
+        writes.append((out_tri, dr.gather(m.UInt32, tri, ids), at))
+        scatter_group(writes, at != 0xFFFFFFFF, label="trbvh_split_emit")
+        dr.eval(out_lo, out_hi, out_tri)
+        filled += n
 
     tri_all = dr.arange(m.UInt32, nf)
     emit(dr.compress(s == 0), lo, hi, tri_all)
 
     # Work list: the pieces that still have splits to do.
     ids = dr.compress(s > 0)
+    triangles_split = dr.width(ids)
     wlo = [dr.gather(m.Float, lo[k], ids) for k in range(3)]
     whi = [dr.gather(m.Float, hi[k], ids) for k in range(3)]
     wtri = dr.gather(m.UInt32, tri_all, ids)
     wn = dr.gather(m.UInt32, s, ids)
+    max_s = int(dr.max(wn)[0]) if triangles_split else 0
     iterations = dropped = 0
     consts = grid.consts(m)
     while dr.width(wtri) > 0:
@@ -562,9 +577,12 @@ def presplit(
         wn = dr.gather(m.UInt32, cn, nxt)
         dr.eval(*wlo, *whi, wtri, wn)
 
-    rlo = [concat(out_lo[k]) for k in range(3)]
-    rhi = [concat(out_hi[k]) for k in range(3)]
-    rtri = concat(out_tri)
+    if filled < cap:  # pieces that crossed no plane dropped their remaining splits
+        keep = dr.arange(m.UInt32, filled)
+        out_lo = [dr.gather(m.Float, x, keep) for x in out_lo]
+        out_hi = [dr.gather(m.Float, x, keep) for x in out_hi]
+        out_tri = dr.gather(m.UInt32, out_tri, keep)
+    rlo, rhi, rtri = out_lo, out_hi, out_tri
     dr.eval(*rlo, *rhi, rtri)
     added = dr.width(rtri) - nf
     stats = {
@@ -572,8 +590,8 @@ def presplit(
         "bisection_rounds": rounds_run,
         "s_max": s_max,
         "s_sum": s_sum,
-        "triangles_split": int(dr.count(s > 0)[0]) if nf else 0,
-        "max_s": int(dr.max(s)[0]) if nf else 0,
+        "triangles_split": triangles_split,
+        "max_s": max_s,
         "splits_dropped": dropped,
         "iterations": iterations,
         "references": dr.width(rtri),
