@@ -103,10 +103,18 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
                 best, arg = dr.select(better, c, best), dr.select(better, p, arg)
             else:
                 best = fmin(c, best)
-        a = area(lo[s], hi[s], scale)
+        a = _union_area(lo[s], hi[s], scale)
         copt[s] = fmin(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
     leaves = [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
     return copt, leaves, arg
+
+
+def _union_area(lo: list, hi: list, scale: Any) -> Any:
+    """``work_tree.area`` of a union of treelet leaves, without its clamp of negative
+    extents to zero: a union of non-empty boxes is never empty, so the clamp (3 of ~15
+    operations per subset) would change nothing."""
+    dx, dy, dz = ((hi[k] - lo[k]) * scale for k in range(3))
+    return 2.0 * (dx * dy + dy * dz + dz * dx)
 
 
 def _best_partition(m: Any, copt_at: Any, s: Any) -> Any:
