@@ -83,9 +83,11 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
     ci, ct, max_leaf = model
     size = 1 << n
     lo, hi, count, copt = [None] * size, [None] * size, [None] * size, [None] * size
+    # Reference counts as floats (exact far beyond max_leaf): the leaf cost of each subset
+    # then needs no conversion.
     for j, (llo, lhi, lcount, lcost) in enumerate(leaf_data):
         s = 1 << j
-        lo[s], hi[s], count[s], copt[s] = llo, lhi, lcount, lcost
+        lo[s], hi[s], count[s], copt[s] = llo, lhi, type(lcost)(lcount), lcost
     for s in range(1, size):
         if s & (s - 1) == 0:
             continue
@@ -97,7 +99,7 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
         for p in partitions(s):
             c = copt[p] + copt[s ^ p]
             if best is None:
-                best, arg = c, (count[1] & 0) + p if s == size - 1 else None
+                best, arg = c, (leaf_data[0][2] & 0) + p if s == size - 1 else None
             elif s == size - 1:
                 better = c < best
                 best, arg = dr.select(better, c, best), dr.select(better, p, arg)
@@ -105,7 +107,7 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
                 best = fmin(c, best)
         a = _union_area(lo[s], hi[s], scale)
         copt[s] = fmin(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
-    leaves = [(lo[1 << j], hi[1 << j], count[1 << j]) for j in range(n)]
+    leaves = [(lo[1 << j], hi[1 << j], leaf_data[j][2]) for j in range(n)]
     return copt, leaves, arg
 
 
