@@ -236,6 +236,20 @@ def test_presplit_pieces_valid_and_budget() -> None:
     assert r.stats["s_max"] == s_max and r.stats["s_sum"] <= s_max
 
 
+def test_splits_past_the_last_grid_plane_are_dropped() -> None:
+    """Far from the origin the grid keeps few levels (planes 8 float32 ulps apart at
+    least): a unit soup at 2^19 has one plane per axis, so a triangle granted more splits
+    than the planes its pieces cross keeps pieces that cross none. Their remaining splits
+    are dropped and counted, and the references still cover every triangle exactly once
+    per piece (the output buffers are trimmed to what was written)."""
+    tris = _soup(400, seed=11, long_frac=0.3).astype(np.float64) + 2.0**19
+    tris = tris.astype(np.float32)
+    r, tlo, thi, _, _, _ = _run(tris)
+    assert r.stats["splits_dropped"] > 0, r.stats
+    assert len(r.tri) == len(tris) + r.stats["s_sum"] - r.stats["splits_dropped"]
+    _check_pieces(tris, r, tlo, thi)
+
+
 def test_beta_zero_gives_no_splits() -> None:
     tris = _soup(500, seed=4)
     r, tlo, thi, _, _, _ = _run(tris, beta=0.0)
