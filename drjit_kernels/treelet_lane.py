@@ -10,7 +10,7 @@ gigabytes of scratch. Here each lane forms its treelet, runs the same DP with th
   is numerically below S), so no barrier is needed;
 * the recurrence, the partitions (same bit trick, ``treelet.partitions``) and the
   tie-breaking (first minimum) are those of the warp version: both give the same cost;
-* the kernel is large (~6,850 operations for n = 7) and is launched once per tree level,
+* the kernel is large (~9,100 operations for n = 7) and is launched once per tree level,
   so tracing it in Python would dominate; it is wrapped in ``dr.freeze``, which records
   the launch once and replays it for every level (all widths follow ``roots``);
 * the DP keeps only the minimum cost of each subset, not the partition reaching it; the
