@@ -207,8 +207,7 @@ def _initial_tree(
     nf = dr.width(lo[0])
     # Halves first: lo + hi overflows for coordinates past 2^127 (the same value elsewhere).
     cen = [0.5 * lo[k] + 0.5 * hi[k] for k in range(3)]
-    clo = [float(dr.min(c)[0]) for c in cen]
-    chi = [float(dr.max(c)[0]) for c in cen]
+    clo, chi = box_bounds(cen, cen)
     codes = morton_codes(cen, clo, chi, cfg.morton_bits)
     dr.eval(codes)
     timer.lap("morton")

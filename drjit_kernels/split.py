@@ -582,9 +582,8 @@ def presplit(
         out_lo = [dr.gather(m.Float, x, keep) for x in out_lo]
         out_hi = [dr.gather(m.Float, x, keep) for x in out_hi]
         out_tri = dr.gather(m.UInt32, out_tri, keep)
-    rlo, rhi, rtri = out_lo, out_hi, out_tri
-    dr.eval(*rlo, *rhi, rtri)
-    added = dr.width(rtri) - nf
+    dr.eval(*out_lo, *out_hi, out_tri)
+    added = dr.width(out_tri) - nf
     stats = {
         "D": d,
         "bisection_rounds": rounds_run,
@@ -594,6 +593,6 @@ def presplit(
         "max_s": max_s,
         "splits_dropped": dropped,
         "iterations": iterations,
-        "references": dr.width(rtri),
+        "references": dr.width(out_tri),
     }
-    return SplitResult(rlo, rhi, rtri, added, stats)
+    return SplitResult(out_lo, out_hi, out_tri, added, stats)

@@ -67,7 +67,7 @@ def _form(m: Any, arrays: tuple, roots: Any, n: int, ni: Any) -> tuple[list, lis
     return leaves, internal
 
 
-def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, Any]:
+def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, Any]:
     """c_opt of every subset, in registers. Only the minimum over the partitions is kept
     here (add + min per partition): tracking the arg-min too (a compare and a select per
     partition, and 120 more live registers to the write-back) made the DP kernel
@@ -76,8 +76,7 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
     exception is the root subset, which every write-back visits and which has the most
     partitions (63 for n = 7): its arg-min is tracked here (+2% operations), and the
     DP kernel got 5-10% faster (kernel history, conference and kitchen, alternating runs
-    of a one-off script). Returns (c_opt per subset, the leaves' (lo, hi, count), the
-    root subset's best partition).
+    of a one-off script). Returns (c_opt per subset, the root subset's best partition).
     ``leaf_data``: (lo, hi, count, cost) of each treelet leaf; ``scale``: the tree's
     area scale."""
     ci, ct, max_leaf = model
@@ -105,18 +104,10 @@ def _dp(leaf_data: list, n: int, model: tuple, scale: Any) -> tuple[list, list, 
                 best, arg = dr.select(better, c, best), dr.select(better, p, arg)
             else:
                 best = fmin(c, best)
-        a = _union_area(lo[s], hi[s], scale)
+        # a union of non-empty boxes is never empty: no clamp (3 of ~15 operations)
+        a = area(lo[s], hi[s], scale, nonempty=True)
         copt[s] = fmin(ci * a + best, leaf_cost(a, count[s], ct, max_leaf))
-    leaves = [(lo[1 << j], hi[1 << j], leaf_data[j][2]) for j in range(n)]
-    return copt, leaves, arg
-
-
-def _union_area(lo: list, hi: list, scale: Any) -> Any:
-    """``work_tree.area`` of a union of treelet leaves, without its clamp of negative
-    extents to zero: a union of non-empty boxes is never empty, so the clamp (3 of ~15
-    operations per subset) would change nothing."""
-    dx, dy, dz = ((hi[k] - lo[k]) * scale for k in range(3))
-    return 2.0 * (dx * dy + dy * dz + dz * dx)
+    return copt, arg
 
 
 def _best_partition(m: Any, copt_at: Any, s: Any) -> Any:
@@ -162,7 +153,7 @@ def _chain(values: list, s: Any) -> Any:
 
 def _union(leaf_data: list, s: Any) -> tuple[list, list, Any]:
     lo, hi, count = None, None, None
-    for j, (llo, lhi, lcount) in enumerate(leaf_data):
+    for j, (llo, lhi, lcount, _) in enumerate(leaf_data):
         inside = (s & (1 << j)) != 0
         if lo is None:
             lo = [dr.select(inside, v, dr.inf) for v in llo]
@@ -179,8 +170,9 @@ def _rebuild(roots: Any, n: int, leaves: list, internal: list, dp: tuple) -> tup
     """The optimal topology, top-down from the root subset, in the order of a row of the
     write-back buffer (``_slots``): the 2(n - 1) children of internal nodes 0 .. n - 2
     (``2j + side``), and the records of internal nodes 1 .. n - 2 (the root keeps its box
-    and count; ``_scatter`` writes its refreshed cost for every treelet)."""
-    copt, leaf_data, root_split = dp
+    and count; ``_scatter`` writes its refreshed cost for every treelet). ``dp`` =
+    (c_opt per subset, the root subset's best partition, the leaves' records)."""
+    copt, root_split, leaf_data = dp
     size = 1 << n
     m = module_of(roots)
     copt_at = _as_local(copt, roots)
@@ -221,7 +213,8 @@ def _slots(n: int) -> tuple[int, int, int]:
 def _lane_restructure(arrays: tuple, roots: Any, n: int, ni: Any, model: tuple, out: Any) -> tuple:
     m = module_of(roots)
     leaves, internal = _form(m, arrays, roots, n, ni)
-    dp = _dp([read_nodes(m, arrays[1], x) for x in leaves], n, model, arrays[2])
+    leaf_data = [read_nodes(m, arrays[1], x) for x in leaves]
+    dp = (*_dp(leaf_data, n, model, arrays[2]), leaf_data)  # (c_opt, root split, leaves)
     # The root's cost, refreshed here from its children (a descendant treelet may have
     # been rewritten at a deeper level): the refit of the roots, in the DP's kernel.
     fresh = recost_expr(arrays, roots, model)
@@ -344,5 +337,5 @@ def lane_root_costs(leaves: Any, cm: Any) -> Any:
                 dr.gather(m.Float, leaves.cost, x),
             )
         )
-    copt, *_ = _dp(data, n, (cm.ci, cm.ct, cm.max_leaf), 1.0)
+    copt, _ = _dp(data, n, (cm.ci, cm.ct, cm.max_leaf), 1.0)
     return copt[(1 << n) - 1]

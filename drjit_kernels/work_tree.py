@@ -123,15 +123,17 @@ def leaf_cost(a: Any, count: Any, ct: float, max_leaf: int) -> Any:
     return dr.select(count <= max_leaf, ct * a * type(a)(count), dr.inf)
 
 
-def area(lo: list, hi: list, scale: Any) -> Any:
+def area(lo: list, hi: list, scale: Any, nonempty: bool = False) -> Any:
     """Surface area of boxes given as component lists (zero for an empty/point box), with
     every extent multiplied by ``scale`` first: the power of two that maps the scene's
     extent to ~2^50 (``area_scale_for``), so that areas and costs are neither denormal
     (flushed to zero by Dr.Jit's worker threads) nor infinite for scenes of any size.
     Scaling every extent by a power of two scales every area and SAH cost exactly by its
     square, so no decision of the builder depends on it where nothing under- or
-    overflows."""
-    dx, dy, dz = (fmax((hi[k] - lo[k]) * scale, 0.0) for k in range(3))
+    overflows. ``nonempty``: the caller's boxes are never empty, so the clamp of negative
+    extents to zero is left out (the lane DP's ~120 subset areas per treelet)."""
+    ext = ((hi[k] - lo[k]) * scale for k in range(3))
+    dx, dy, dz = ext if nonempty else (fmax(e, 0.0) for e in ext)
     return 2.0 * (dx * dy + dy * dz + dz * dx)
 
 
