@@ -80,6 +80,8 @@ OPTS = {
     "planes": "octant",
     "leaves": "1",
     "root": "gather",
+    "packets": "auto",
+    "pop": "early",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -468,6 +470,9 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
             bvh, o, d, tmin, tmax, False, counters, active
         )
         nb = nn * 2 if counters else None
+    elif k := _packets().use_packets(bvh, d, False, counters):
+        T, (t, ref, u, v) = _packets().trace_packets(bvh, o, d, tmin, tmax, False, k, active)
+        nn = nb = nt = ni = None
     elif use_persistent(bvh, d, False, counters):
         T, (t, ref, u, v) = _traverse_persistent(bvh, o, d, tmin, tmax, False, active)
         nn = nb = nt = ni = None
@@ -505,11 +510,20 @@ def occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     return _occluded(bvh, o, d, tmin, tmax, counters, active)
 
 
+def _packets():
+    from . import packets  # imports this module: a late import avoids the cycle
+
+    return packets
+
+
 def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     if isinstance(bvh, Bvh):
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
             bvh, o, d, tmin, tmax, True, counters, active
         )
+    elif k := _packets().use_packets(bvh, d, True, counters):
+        _, (_, ref, _, _) = _packets().trace_packets(bvh, o, d, tmin, tmax, True, k, active)
+        nn = nt = None
     elif use_persistent(bvh, d, True, counters):
         _, (_, ref, _, _) = _traverse_persistent(bvh, o, d, tmin, tmax, True, active)
         nn = nt = None
@@ -580,15 +594,29 @@ def _slab_tests(ray: _Ray, tmax, w: int, plane):
 def _wide_boxes_octant(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """``_wide_boxes`` gathering each axis's near and far planes directly: the plane's
     offset comes from the ray's direction sign, so the per-slot selects go away."""
+    return _octant_tests(ray, tmax, _octant_planes(T, box, ray.neg, node, w, active), w)
+
+
+def _octant_planes(T: _Types, box, neg: list, node, w: int, active) -> list:
+    """[(near, far) per axis], each a list of the ``w`` slots' planes: the planes a ray
+    with direction signs ``neg`` enters and leaves each child box by."""
     base, half = (3 * w) * node, w // 2
-    hits, tns = None, None
+    out = []
     for k in range(3):
-        near_off = dr.select(ray.neg[k], (k + 3) * half, k * half)
-        far_off = dr.select(ray.neg[k], k * half, (k + 3) * half)
+        near_off = dr.select(neg[k], (k + 3) * half, k * half)
+        far_off = dr.select(neg[k], k * half, (k + 3) * half)
         near, far = [], []
         for q in range(half):
             near += _split64(T, dr.gather(T.UInt64, box, base + near_off + q, active))
             far += _split64(T, dr.gather(T.UInt64, box, base + far_off + q, active))
+        out.append((near, far))
+    return out
+
+
+def _octant_tests(ray: _Ray, tmax, planes: list, w: int):
+    """(hit, tnear) of the ``w`` slots from ``_octant_planes`` fetched for ``ray``'s signs."""
+    hits, tns = None, None
+    for k, (near, far) in enumerate(planes):
         tn_k = [(x - ray.o[k]) * ray.inv[k] for x in near]
         tf_k = [(x - ray.o[k]) * ray.inv[k] for x in far]
         if tns is None:  # NaN (0*inf) first, so the select-based min/max drop it
@@ -623,9 +651,19 @@ def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
 
 def _wide_triangle(T: _Types, tri, ray: _Ray, ref, tmax, active):
     """Watertight test of reference ``ref`` from its five packed UInt64 (see ``wide``)."""
+    return _tri_test(T, ray, _tri_words(T, tri, ref, active), tmax, active)
+
+
+def _tri_words(T: _Types, tri, ref, active) -> list:
+    """The nine vertex coordinates of reference ``ref`` (and a pad), as ten Floats."""
     f = []
     for q in range(5):
         f += _split64(T, dr.gather(T.UInt64, tri, 5 * ref + q, active))
+    return f
+
+
+def _tri_test(T: _Types, ray: _Ray, f: list, tmax, active):
+    """``_woop`` on the coordinates of ``_tri_words``, permuted to the ray's axes."""
     q = [[_pick(f[3 * j : 3 * j + 3], ray.k[i]) for i in range(3)] for j in range(3)]
     return _woop(T, ray, q, tmax, active)
 
@@ -673,6 +711,7 @@ def _node_step(
 
     cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
+    tops = _tops(T, wd, stack, sp, in_node) if OPTS["pop"] == "early" else None
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (T.UInt32(0), True) if root else (cur, inner)
     if wd.nq is not None:
@@ -681,21 +720,39 @@ def _node_step(
         hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)
     else:
         hits, tns = _wide_boxes(T, wd.box, ray, node, t, w, fetch)
-    if OPTS["child64"] != "0":
-        kids = []
-        for j in range(w // 2):
-            pair = dr.gather(T.UInt64, wd.child64, (w // 2) * node + j, fetch)
-            kids += [T.UInt32(pair & 0xFFFFFFFF), T.UInt32(pair >> 32)]
-    else:
-        kids = [dr.gather(T.UInt32, wd.child, w * node + j, fetch) for j in range(w)]
+    kids = _wide_kids(T, wd, node, fetch)
     hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
     if counters:
         nn = dr.select(inner, nn + 1, nn)
         for c in kids:  # every non-empty slot of a visited node is one box test
             nb = dr.select(inner & (c != EMPTY), nb + 1, nb)
-    # Nearest first: sort (tnear, child) with misses last, push all but the nearest
-    # far-to-near, so the stack pops them in order of distance.
     keys = [dr.select(h, tn, dr.inf) for h, tn in zip(hits, tns, strict=True)]
+    st[:] = [cur, sp, stack, tc, te, t, nn, nb, *pend]
+    _descend(T, wd, st, in_node, inner, hits, keys, kids, tops)
+
+
+def _wide_kids(T: _Types, wd: _WideData, node, fetch) -> list:
+    """The ``w`` child references of wide ``node`` (``EMPTY`` for an unused slot)."""
+    if OPTS["child64"] == "0":
+        return [dr.gather(T.UInt32, wd.child, wd.w * node + j, fetch) for j in range(wd.w)]
+    kids = []
+    for j in range(wd.w // 2):
+        pair = dr.gather(T.UInt64, wd.child64, (wd.w // 2) * node + j, fetch)
+        kids += [T.UInt32(pair & 0xFFFFFFFF), T.UInt32(pair >> 32)]
+    return kids
+
+
+def _descend(
+    T: _Types, wd: _WideData, st: list, in_node, inner, hits, keys, kids, tops=None
+) -> None:
+    """The rest of a node visit once its children are tested: go to the nearest hit child
+    (smallest ``keys``), push the other hit ones, pop where none is hit; a lane that
+    reaches a leaf loads its triangle range and pops its next node. ``st`` as in
+    ``_node_step``, updated in place."""
+    cur, sp, stack, tc, te, t, nn, nb, *pend = st
+    w = wd.w
+    # Nearest first: sort (key, child) with misses last, push all but the nearest
+    # far-to-near, so the stack pops them in order of distance.
     if wd.leaves_first:
         # Any hit: leaf children before inner ones. A leaf is one cheap visit that may end
         # the ray, and a leaf high in the tree holds triangles too large to go deeper,
@@ -712,16 +769,39 @@ def _node_step(
     for j in range(1, w):
         stack.write(kids[j], _slot(sp + nhit - 1 - j, wd.stack_size), inner & (nhit > j))
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
-    popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
-    cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
+    if tops is None:
+        popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
+        cur = dr.select(inner, dr.select(nhit > 0, kids[0], popped), cur)
+    else:
+        # The stack's two top entries were read before this visit: every pop below is
+        # a select, so no stack load waits on the node's box tests.
+        top1, top2 = tops
+        nxt = dr.select(inner & (nhit > 1), kids[1], top1)
+        nxt = dr.select(inner & (nhit == 0), top2, nxt)
+        sp = dr.select(inner & (nhit == 0) & (sp > 0), sp - 1, sp)
+        cur = dr.select(inner, dr.select(nhit > 0, kids[0], top1), cur)
     leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
     load = leaf
     if pend:  # two leaves per round: a lane that already holds one postpones this one
         load = leaf & (tc >= te)
         pend = [dr.select(leaf & ~load, cur, pend[0])]
     tc, te = _leaf_range(wd, cur, load, tc, te)
-    popped, sp = _pop(T, stack, sp, leaf, wd.stack_size)
+    if tops is None:
+        popped, sp = _pop(T, stack, sp, leaf, wd.stack_size)
+    else:
+        popped = nxt
+        sp = dr.select(leaf & (sp > 0), sp - 1, sp)
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
+
+
+def _tops(T: _Types, wd: _WideData, stack, sp, mask):
+    """The stack's top and second entries (NONE where absent), read where ``mask``."""
+    out = []
+    for depth in (1, 2):
+        has = mask & (sp >= depth)
+        val = stack.read(_slot(sp - depth, wd.stack_size), has)
+        out.append(dr.select(has, val, T.UInt32(NONE)))
+    return out
 
 
 def _leaf_range(wd: _WideData, leaf, mask, tc, te):

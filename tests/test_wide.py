@@ -288,3 +288,91 @@ def test_two_leaves_per_round_agree(w, monkeypatch):
     assert out["2"][3].sum() > out["1"][3].sum()
     for a, b in zip(persistent, want, strict=True):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("w", [4, 8])
+@pytest.mark.parametrize("leaves", ["1", "2"])
+def test_early_pops_agree(w, leaves, monkeypatch):
+    """Reading the stack's two top entries before a node visit (``pop=early``) visits the
+    same nodes in the same order as popping after the box tests: same hits, same counters
+    (iterations included), through the plain and the persistent loops. The builder's
+    trees, not the median-split oracle's: in those no lane ever pops a leaf at a node
+    whose children all miss, the case that needs the second entry."""
+    from trbvh.drjit_kernels.build import build
+
+    rng = np.random.default_rng(50 + w)
+    pos, idx = soup(rng, 900)
+    wb = wide.collapse(build(pos, idx), w)
+    rays, active = _persistent_case(rng, 3000)
+    out = {}
+    for pop in ("late", "early"):
+        _opts(monkeypatch, persistent="0", pop=pop, leaves=leaves)
+        hit = trace(wb, rays, counters=True)
+        counts = [getattr(hit, f).numpy() for f in ("nodes", "boxes", "tris", "iters")]
+        out[pop] = [hit.t.numpy(), _prims(hit), occluded(wb, rays), *counts]
+        _opts(monkeypatch, persistent="1")
+        out[pop] += [*_query(wb, rays, active, False), _query(wb, rays, active, True)]
+    for a, b in zip(out["late"], out["early"], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
+def _camera_rays(n: int, coherent: bool = True) -> np.ndarray:
+    """Rays from one point through a grid of directions in scanline order (camera-like,
+    so neighbours are coherent), a few with direction signs unlike their neighbours'."""
+    side = int(np.ceil(np.sqrt(n)))
+    j = np.arange(n)
+    u, v = (j % side) / side - 0.5, (j // side) / side - 0.5  # crosses 0: sign changes
+    d = np.stack([u, v, np.full(n, 1.0)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.tile([0.1, -0.05, -3.0], (n, 1))
+    cols = [o, d, np.zeros((n, 1)), np.full((n, 1), np.inf)]
+    return np.concatenate(cols, 1).astype(np.float32)
+
+
+@pytest.mark.parametrize("k", [2, 3, 4])
+@pytest.mark.parametrize("n_rays", [1, 37, 3001])
+def test_packets_match_the_per_ray_loop(k, n_rays, monkeypatch):
+    """``k`` rays per lane (``packets.trace_packets``) give every ray the closest hit and
+    occlusion of the per-ray loop: camera-like rays (coherent, with packets whose rays'
+    direction signs differ, traced apart) and random ones, invalid and inactive lanes,
+    ray counts that do not fill the last packet."""
+    from trbvh.drjit_kernels import packets
+    from trbvh.drjit_kernels.build import build
+
+    rng = np.random.default_rng(60 + k + n_rays)
+    pos, idx = soup(rng, 900)
+    wb = wide.collapse(build(pos, idx), 4)
+    cam = _camera_rays(n_rays)
+    cam[::5, 7] = rng.uniform(1.0, 4.0, len(cam[::5]))
+    rays, active = _persistent_case(rng, n_rays)
+    hits = []
+    for case in (cam, rays):
+        _opts(monkeypatch, persistent="0", packets="0")
+        want = [*_query(wb, case, active, False), _query(wb, case, active, True)]
+        _opts(monkeypatch, packets=str(k))
+        assert packets.use_packets(wb, [Float(case[:, 3])], False, False) == k
+        got = [*_query(wb, case, active, False), _query(wb, case, active, True)]
+        (t0, p0, u0, v0, ok0, occ0), (t1, p1, u1, v1, ok1, occ1) = want, got
+        same = p0 == p1  # only exact ties (two triangles at one t) may differ
+        assert np.array_equal(t0, t1) and same.mean() > 0.99
+        assert np.array_equal(u0[same], u1[same]) and np.array_equal(v0[same], v1[same])
+        assert np.array_equal(ok0, ok1) and np.array_equal(occ0, occ1)
+        hits.append(ok0.sum())
+    assert min(hits) >= n_rays // 10  # both sets hit the soup
+
+
+def test_packet_rule(monkeypatch):
+    from trbvh.drjit_kernels import packets
+
+    rng = np.random.default_rng(4)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 50)), 4)
+    cam, rand = _camera_rays(4096), random_rays(rng, 4096)
+    d_cam = [Float(cam[:, 3 + k]) for k in range(3)]
+    d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
+    assert traverse.OPTS["packets"] == "auto"
+    assert packets.use_packets(wb, d_cam, False, False) == 0  # small tree: per ray
+    monkeypatch.setattr(packets, "MIN_NODES", 1)
+    assert packets.use_packets(wb, d_cam, False, False) == packets.K_DEFAULT
+    assert packets.use_packets(wb, d_rand, False, False) == 0  # incoherent
+    assert packets.use_packets(wb, d_cam, True, False) == 0  # any hit
+    assert packets.use_packets(wb, d_cam, False, True) == 0  # counters
