@@ -15,8 +15,9 @@ Statistics (from separate counting runs of the plain loop): per closest-hit ray 
 node fetches (``nodes``), child boxes tested (``boxes``, whatever the node width),
 triangle tests and loop trips, SIMD efficiency = mean loop iterations per ray / mean
 iterations per 16-lane packet (1.0 when all rays of a packet need the same number of
-trips), and which loop the closest-hit query took (``traverse.use_persistent``: plain or
-persistent lanes); per any-hit ray the mean node fetches and triangle tests.
+trips), and which loop the closest-hit query took (``packets.use_packets`` and
+``traverse.use_persistent``: plain, "packets of k" rays per lane or persistent lanes); per
+any-hit ray the mean node fetches and triangle tests.
 
 A second table (wide BVHs) bounds what any traversal that fetches node data per lane
 could reach at these counts: the 64-bit gathers per ray times the cost of one lane gather
@@ -37,6 +38,16 @@ from .scenes import builtin_scenes, corpus_paths
 PACKET = 16  # lanes per LLVM vector on this machine (AVX-512); the CUDA warp is 32
 
 _BVH_CACHE: dict = {}  # scene key -> built BVH, so repeated benchmarks build once
+
+
+def _closest_loop(bvh, d) -> str:
+    """Which loop an evaluated closest-hit query on ``bvh`` takes (the dispatch order of
+    ``traverse._intersect``)."""
+    from trbvh.drjit_kernels import packets, traverse
+
+    if k := packets.use_packets(bvh, d, False, False):
+        return f"packets of {k}"
+    return "persistent" if traverse.use_persistent(bvh, d, False, False) else "plain"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -177,7 +188,7 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     t_m = np.asarray(theirs_c()[0])
     row["hit_agree"] = float(np.mean(np.isfinite(t_o) == np.isfinite(t_m)))
     if accel.bvh is not None:
-        row["persistent"] = traverse.use_persistent(accel.bvh, ray.d, False, False)
+        row["loop"] = _closest_loop(accel.bvh, ray.d)
         h = traverse.intersect(
             accel.bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, counters=True, active=active
         )
@@ -310,7 +321,7 @@ def table(rows: list[dict]) -> str:
             f"| {r['mrays_mi_a']:.2f} | {r['ratio_a']:.2f} | {r.get('nodes', 0):.1f} "
             f"| {r.get('boxes', 0):.1f} "
             f"| {r.get('tris', 0):.1f} | {r.get('iters', 0):.1f} | {r.get('simd_eff', 0):.2f} "
-            f"| {'persistent' if r.get('persistent') else 'plain'} "
+            f"| {r.get('loop', 'plain')} "
             f"| {r.get('any_nodes', 0):.1f} | {r.get('any_tris', 0):.1f} |"
         )
     if rows:

@@ -313,6 +313,35 @@ def test_adapter_persistent_lanes_match_plain_loop(persistent, monkeypatch):
         assert np.array_equal(a, b)
 
 
+@pytest.mark.parametrize("packets", ["2", "auto"])
+def test_adapter_packets_match_plain_loop(packets, monkeypatch):
+    # Two rays per lane through the adapter: Mitsuba (AD) types, analytic shapes merged
+    # after the triangle hit, a partly inactive mask, and camera rays (coherent).
+    from trbvh.drjit_kernels import packets as pk
+    from trbvh.drjit_kernels import traverse
+
+    scene = small_cornell(ANALYTIC)
+    acc = TrbvhAccel(scene, builder=median_split_bvh)
+    sensor = scene.sensors()[0]
+    u = np.linspace(0.01, 0.99, 70)
+    px, py = np.meshgrid(u, u)
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(px.ravel(), py.ravel()), mi.Point2f(0.5))
+    active = mi.Bool(np.random.default_rng(2).uniform(size=dr.width(ray.o)) > 0.2)
+    monkeypatch.setitem(traverse.OPTS, "packets", "0")
+    plain = acc.ray_intersect_preliminary(ray, active)
+    want = [plain.t.numpy(), plain.prim_index.numpy(), plain.shape_index.numpy()]
+    occ = acc.ray_test(ray, active).numpy()
+    monkeypatch.setitem(traverse.OPTS, "packets", packets)
+    monkeypatch.setattr(pk, "MIN_NODES", 1)
+    assert pk.use_packets(acc.bvh, ray.d, False, False) == 2
+    got = acc.ray_intersect_preliminary(ray, active)
+    have = [got.t.numpy(), got.prim_index.numpy(), got.shape_index.numpy()]
+    for a, b in zip(want, have, strict=True):
+        assert np.array_equal(a, b)
+    assert np.array_equal(occ, acc.ray_test(ray, active).numpy())
+    assert np.isfinite(want[0]).mean() > 0.5
+
+
 def test_bench_trace_cli_rows(capsys):
     args = ["bench-trace", "cornell-box", "--rays", "2000", "--repeat", "1", "--json"]
     assert cli.main(args) == 0
@@ -321,7 +350,7 @@ def test_bench_trace_cli_rows(capsys):
     for r in rows:
         assert r["hit_agree"] >= 0.999 and r["mrays_ours_c"] > 0 and r["mrays_mi_a"] > 0
         assert 0 < r["simd_eff"] <= 1 and r["nodes"] > 0
-        assert r["persistent"] is False  # a 36-triangle tree: the plain loop
+        assert r["loop"] == "plain"  # a 36-triangle tree: the plain loop
         # any hit stops at its first hit: on average less work than the closest hit
         assert 0 < r["any_nodes"] <= r["nodes"] and r["any_tris"] <= r["tris"]
         # the gather bound: 14 words per 4-wide node visit, 5 per triangle test
