@@ -64,34 +64,39 @@ class _Packet:
         n = dr.width((o, d, tmin, tmax))
         self.n, self.k, self.m = n, k, (n + k - 1) // k
         lane = dr.arange(T.UInt32, self.m)
-        full = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin, tmax)]
-        act = T.Bool(active) | dr.zeros(T.Bool, n)
-        dr.eval(full, act)
+        # Per-ray inputs are read in place (no copy); width-1 ones are used as they are.
+        self.full = [T.Float(x) for x in (*o, *d, tmin, tmax)]
+        self.act = T.Bool(active)
         adaptive = tv.adaptive_scaling(wb)
         self.idx, self.rays, self.ok, self.t0 = [], [], [], []
-        self.full, self.act = full, act
-        stray = dr.zeros(T.Bool, n)
+        self.strays = []  # per ray slot r > 0: the input rays traced on their own
         for r in range(k):
             idx = lane * k + r
             inside = idx < n
-            g = [dr.gather(T.Float, x, idx, inside) for x in full]
+            g = [_read(T.Float, x, idx, inside, n) for x in self.full]
             ray = tv._Ray(T, g[0:3], g[3:6], g[6], adaptive=adaptive)
-            ok = tv._ray_ok(T, ray, g[3:6], g[7], dr.gather(T.Bool, act, idx, inside) & inside)
+            ok = tv._ray_ok(T, ray, g[3:6], g[7], _read(T.Bool, self.act, idx, inside, n) & inside)
             if r:  # a ray whose direction signs differ from ray 0's is traced on its own
                 same = _all([a == b for a, b in zip(ray.neg, self.rays[0].neg, strict=True)])
-                dr.scatter(stray, True, idx, ok & ~same)
+                lanes = dr.compress(inside & ~same)
+                if dr.width(lanes):
+                    self.strays.append(lanes * k + r)
                 ok = ok & same
             self.idx.append(idx)
             self.rays.append(ray)
             self.ok.append(ok)
             self.t0.append(g[7])
-        self.stray = dr.compress(stray)
 
     def live(self, refs: list, any_hit: bool) -> list:
         """Rays still tracing: valid ones, less any-hit rays that found their hit."""
         if not any_hit:
             return self.ok
         return [ok & (ref == NONE) for ok, ref in zip(self.ok, refs, strict=True)]
+
+
+def _read(t: type, x, idx, mask, n: int):
+    """Element ``idx`` of per-ray input ``x``, or ``x`` itself where it is one value."""
+    return dr.gather(t, x, idx, mask) if dr.width(x) == n and n > 1 else x
 
 
 def _all(masks: list):
@@ -199,24 +204,28 @@ def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
 
     out = dr.while_loop(state, cond, body, label=f"trbvh_packets_w{wd.w}_k{k}")
     res = unflat(out[5:])
-    dr.eval(res)  # one traversal kernel for all k rays' outputs, then the scatters
-    full = [dr.empty(T.Float, pk.n), dr.empty(T.UInt32, pk.n),
-            dr.empty(T.Float, pk.n), dr.empty(T.Float, pk.n)]  # fmt: skip
-    for r in range(k):
-        inside = pk.idx[r] < pk.n
-        for x, y in zip(full, res[r], strict=True):
-            dr.scatter(x, y, pk.idx[r], inside)
-    if dr.width(pk.stray):
+    dr.eval(res)  # one traversal kernel for all k rays' outputs
+    # Back to one entry per ray: ray j is ray j % k of lane j // k (a gather per field
+    # and ray, in one kernel; scatters from the loop's outputs relaunched the loop).
+    j = dr.arange(T.UInt32, pk.n)
+    lane, slot = j // k, j % k
+    full = []
+    for f in range(4):
+        v = dr.gather(type(res[0][f]), res[0][f], lane)
+        for r in range(1, k):
+            v = dr.select(slot == r, dr.gather(type(res[r][f]), res[r][f], lane), v)
+        full.append(v)
+    for ids in pk.strays:
         dr.eval(full)  # their packet's placeholder results first, then the real ones
-        _trace_strays(wb, pk, any_hit, full)
+        _trace_strays(wb, pk, ids, any_hit, full)
     return T, tuple(full)
 
 
-def _trace_strays(wb, pk: _Packet, any_hit: bool, full: list) -> None:
-    """The rays left out of their packets, traced one per lane; results into ``full``."""
-    ids = pk.stray
-    g = [dr.gather(type(x), x, ids) for x in pk.full]
-    act = dr.gather(type(pk.act), pk.act, ids)
+def _trace_strays(wb, pk: _Packet, ids, any_hit: bool, full: list) -> None:
+    """Rays ``ids``, left out of their packets, traced one per lane; results into
+    ``full``."""
+    g = [_read(type(x), x, ids, True, pk.n) for x in pk.full]
+    act = _read(type(pk.act), pk.act, ids, True, pk.n)
     _, out = tv._traverse_wide(wb, g[0:3], g[3:6], g[6], g[7], any_hit, False, act)
     for x, y in zip(full, (out[5], out[6], out[7], out[8]), strict=True):
         dr.scatter(x, y, ids)

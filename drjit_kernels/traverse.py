@@ -971,6 +971,7 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
     return big and packet_coherence(d) < COHERENT
 
 
+COHERENCE_SAMPLE = 2048  # packets that packet_coherence reads (32K rays)
 PACKET = 16  # lanes per LLVM vector with AVX-512 (what the coherence statistic groups)
 COHERENT = 0.9
 # Small trees have short rays, whose swap costs more than the idle lanes it saves
@@ -980,10 +981,16 @@ PERSISTENT_MIN_NODES = 4096
 
 def packet_coherence(d) -> float:
     """Mean length of the mean unit direction of consecutive ``PACKET``-ray groups: 1 when
-    the rays of a packet are parallel (camera rays), ~0 for random directions."""
-    n = dr.width(d[0]) // PACKET * PACKET
+    the rays of a packet are parallel (camera rays), ~0 for random directions. Measured
+    on at most ``COHERENCE_SAMPLE`` packets spread evenly over the rays: the query rules
+    read it once or twice per call, and all packets of 1M rays took 2.7 ms, 5% of a
+    conference camera-ray query."""
+    packets = dr.width(d[0]) // PACKET
+    step = max(1, packets // COHERENCE_SAMPLE)
     Float = type(d[0])
-    idx = dr.arange(dr.uint32_array_t(Float), n)
+    UInt32 = dr.uint32_array_t(Float)
+    j = dr.arange(UInt32, min(packets, COHERENCE_SAMPLE) * PACKET)
+    idx = (j // PACKET) * (step * PACKET) + j % PACKET
     u = [dr.gather(Float, d[k], idx) for k in range(3)]
     inv = dr.rsqrt(dr.maximum(u[0] * u[0] + u[1] * u[1] + u[2] * u[2], 1e-30))
     m = [dr.block_sum(u[k] * inv, PACKET) for k in range(3)]

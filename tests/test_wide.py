@@ -376,3 +376,16 @@ def test_packet_rule(monkeypatch):
     assert packets.use_packets(wb, d_rand, False, False) == 0  # incoherent
     assert packets.use_packets(wb, d_cam, True, False) == 0  # any hit
     assert packets.use_packets(wb, d_cam, False, True) == 0  # counters
+
+
+def test_packet_coherence_samples_spread_packets():
+    """The statistic reads at most ``COHERENCE_SAMPLE`` packets, spread over all rays: a
+    set whose first half is camera-like and second half random reads about half."""
+    rng = np.random.default_rng(8)
+    n = 16 * 4 * traverse.COHERENCE_SAMPLE
+    d = np.tile([0.0, 0.6, 0.8], (n, 1))
+    d[n // 2 :] = random_rays(rng, n - n // 2)[:, 3:6]
+    got = traverse.packet_coherence([Float(d[:, k]) for k in range(3)])
+    u = d.reshape(-1, 16, 3) / np.linalg.norm(d, axis=1).reshape(-1, 16, 1)
+    want = np.linalg.norm(u.mean(1), axis=1).mean()  # every packet
+    assert got == pytest.approx(want, abs=0.02) and 0.4 < got < 0.7
