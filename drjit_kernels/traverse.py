@@ -38,9 +38,14 @@ pushed far to near; data read as 64-bit gathers (a gather costs about one load p
 whatever its width, measured); by default the while-while loop of Aila & Laine 2009 (an
 inner node loop until every lane of the packet holds a leaf, then an inner triangle loop),
 which beat the single combined loop above. Any-hit queries visit leaf children first
-(``_node_step``). Evaluated closest-hit queries on incoherent rays take persistent lanes
-(``use_persistent``, ``_traverse_persistent``): a shared ray queue keeps every lane of a
-packet busy; calls inside symbolic loops (Mitsuba integrators) use the plain loop.
+(``_descend``). A node visit reads the stack's top two entries before its box tests, so
+its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
+closest-hit queries on incoherent rays take persistent lanes (``use_persistent``,
+``_traverse_persistent``): a shared ray queue keeps every lane of a packet busy, each trip
+one node and one triangle step (the combined loop: with the queue refilling lanes, a
+while-while round's waits cost more than they save); on coherent rays in large trees they
+take two rays per lane (``packets``). Calls inside symbolic loops (Mitsuba integrators)
+use the plain loop.
 ``OPTS`` holds the lever switches the benchmark compares (README lever table).
 Counters: ``nodes`` = node fetches, ``boxes`` = child boxes tested (2 per binary node,
 non-empty slots of a wide one), ``tris`` = triangle tests, ``iters`` = loop trips of the
@@ -69,7 +74,11 @@ STACK_SIZE = 128
 # "select" (gather all six planes, then select); leaves: leaves per while-while round,
 # "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept);
 # root: "gather" (the root visited like any node) or "broadcast" (its loads from a
-# literal address, ``_root_visit``; README lever table: not kept).
+# literal address, ``_root_visit``; README lever table: not kept); packets: "0" / "K" /
+# "auto", K rays per lane (``packets.use_packets``); pop: "early" (the stack's top two
+# entries read before a node visit, so pops are selects) or "late" (read after the box
+# tests); persistent_step: the persistent loop's trip, "combined" (``_combined_step``)
+# or "rounds" (one while-while round, ``_leaf_rounds``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -82,6 +91,7 @@ OPTS = {
     "root": "gather",
     "packets": "auto",
     "pop": "early",
+    "persistent_step": "combined",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -869,6 +879,20 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 
 
+def _combined_step(T, wd, ray, st: list, counters: bool) -> None:
+    """One trip of the combined loop on ``st`` (as in ``_leaf_rounds``), updated in place:
+    a node step for lanes without pending triangles, then one triangle test for lanes
+    with one pending (a lane that reaches a leaf starts on it in the same trip)."""
+    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+    s = [cur, sp, stack, tc, te, t, nn, nb]
+    _node_step(T, wd, ray, s, counters, (tc >= te) & (cur != NONE))
+    cur, sp, stack, tc, te, t, nn, nb = s
+    s = [tc, te, t, ref, u, v, nt]
+    _tri_step(T, wd, ray, s, counters)
+    tc, te, t, ref, u, v, nt = s
+    st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni + 1 if counters else ni]
+
+
 def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -> None:
     """The first node step of lanes still at the root (wide node 0), in a symbolic ``if``
     that packets skip once past it; ``st`` as in ``_leaf_rounds``, updated in place.
@@ -922,14 +946,10 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     def cond(cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni):
         return _alive(cur, tc, te, ref, any_hit)
 
-    def body(cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni):
-        s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, (tc >= te) & (cur != NONE))
-        cur, sp, stack, tc, te, t, nn, nb = s
-        s = [tc, te, t, ref, u, v, nt]
-        _tri_step(T, wd, ray, s, counters)
-        tc, te, t, ref, u, v, nt = s
-        return cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni + 1 if counters else ni
+    def body(*st):
+        st = list(st)
+        _combined_step(T, wd, ray, st, counters)
+        return tuple(st)
 
     def body_ww(*st):
         st = list(st)
@@ -955,7 +975,11 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
     wide nodes. Measured (ratio to the plain loop, same rays): closest hit on random and
     diffuse rays 1.0-1.35x on conference, kitchen, museum-composite, but primary rays 0.74x
     (their packets are already coherent), any hit 0.8-1.2x and the Cornell box 0.73x
-    (short rays: the swap costs as much as the traversal), hence the "auto" rule."""
+    (short rays: the swap costs as much as the traversal), hence the "auto" rule. (Those
+    figures are for one while-while round per trip; with one combined step per trip, the
+    default ``persistent_step``, closest hit on conference random rays went from 0.37 to
+    0.53x Embree, and any hit moved by -15% (kitchen) to +18% (conference): still not
+    used for any hit.)"""
     mode = OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -1012,7 +1036,8 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     ray varies from run to run; each ray's result does not. Rays go in as 4 x UInt64 (o,
     d, tmin, tmax; an inactive ray gets tmax = NaN, which ``_ray_ok`` refuses), results
     come out as 2 x UInt64, so a swap costs 6 memory operations; it is a symbolic ``if``,
-    skipped by packets in which no lane has finished. Returns (t, ref, u, v)."""
+    skipped by packets in which no lane has finished. Each trip then takes one combined
+    node + triangle step (``OPTS["persistent_step"]``). Returns (t, ref, u, v)."""
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit)
     adaptive = adaptive_scaling(wb)
@@ -1069,7 +1094,10 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         )
         st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
         ray = _Ray(T, None, None, None, state=tuple(rs), adaptive=adaptive)
-        _leaf_rounds(T, wd, ray, st, any_hit, False)
+        if OPTS["persistent_step"] == "combined":
+            _combined_step(T, wd, ray, st, False)
+        else:
+            _leaf_rounds(T, wd, ray, st, any_hit, False)
         cur, sp, stack, tc, te, t, ref, u, v = st[:9]
         return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)
 
