@@ -40,7 +40,7 @@ inner node loop until every lane of the packet holds a leaf, then an inner trian
 which beat the single combined loop above. Any-hit queries visit leaf children first
 (``_descend``). A node visit reads the stack's top two entries before its box tests, so
 its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
-closest-hit queries on incoherent rays take persistent lanes (``use_persistent``,
+queries on incoherent rays take persistent lanes (``use_persistent``,
 ``_traverse_persistent``): a shared ray queue keeps every lane of a packet busy, each trip
 one node and one triangle step (the combined loop: with the queue refilling lanes, a
 while-while round's waits cost more than they save); on coherent rays in large trees they
@@ -78,7 +78,8 @@ STACK_SIZE = 128
 # "auto", K rays per lane (``packets.use_packets``); pop: "early" (the stack's top two
 # entries read before a node visit, so pops are selects) or "late" (read after the box
 # tests); persistent_step: the persistent loop's trip, "combined" (``_combined_step``)
-# or "rounds" (one while-while round, ``_leaf_rounds``).
+# or "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes
+# whose ray is done take the next one every this many trips (a power of two).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -92,6 +93,7 @@ OPTS = {
     "packets": "auto",
     "pop": "early",
     "persistent_step": "combined",
+    "swap_every": "4",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -970,16 +972,14 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
 
     Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
     traces each lane's own ray; there is nothing to redistribute). ``OPTS["persistent"]``:
-    "0" never, "1" always, "auto" for closest-hit queries on incoherent rays
-    (``packet_coherence`` < ``COHERENT``) in trees of at least ``PERSISTENT_MIN_NODES``
-    wide nodes. Measured (ratio to the plain loop, same rays): closest hit on random and
-    diffuse rays 1.0-1.35x on conference, kitchen, museum-composite, but primary rays 0.74x
-    (their packets are already coherent), any hit 0.8-1.2x and the Cornell box 0.73x
-    (short rays: the swap costs as much as the traversal), hence the "auto" rule. (Those
-    figures are for one while-while round per trip; with one combined step per trip, the
-    default ``persistent_step``, closest hit on conference random rays went from 0.37 to
-    0.53x Embree, and any hit moved by -15% (kitchen) to +18% (conference): still not
-    used for any hit.)"""
+    "0" never, "1" always, "auto" for queries on incoherent rays (``packet_coherence`` <
+    ``COHERENT``) in trees of at least ``PERSISTENT_MIN_NODES`` wide nodes. Measured
+    against the plain loop on the same rays (README lever table), with one combined step
+    per trip and swaps every ``OPTS["swap_every"]`` trips: closest hit on diffuse and
+    random rays 1.0-1.5x on conference, kitchen, museum-composite; any hit 1.15-1.5x on
+    conference and museum-composite, kitchen 0.9-1.1x; camera rays 0.7x (their packets
+    are already coherent) and the Cornell box ~0.7x (short rays: the swap costs as much
+    as the traversal), hence the "auto" rule."""
     mode = OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -989,7 +989,7 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
         return mode == "1"
     if mode == "1":
         return True
-    if any_hit or dr.width(d[0]) < 4 * PACKET:
+    if dr.width(d[0]) < 4 * PACKET:
         return False
     big = dr.width(bvh.node_child) // bvh.width >= PERSISTENT_MIN_NODES
     return big and packet_coherence(d) < COHERENT
@@ -1058,7 +1058,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     idle = _Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
     state = (zero + NONE, zero, zero + NONE, zero,
              dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + NONE, fz, fz,
-             *idle)  # fmt: skip
+             zero, *idle)  # fmt: skip
 
     def swap(done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs):
         """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
@@ -1083,8 +1083,17 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     def cond(rid, nxt, *rest):
         return (rid != NONE) | (nxt < n)
 
-    def body(rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs):
+    period = int(OPTS["swap_every"])
+    if period < 1 or period & (period - 1):
+        raise ValueError(f"swap_every must be a power of two, got {period}")
+
+    def body(rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, trip, *rs):
         done = ~_alive(cur, tc, te, ref, any_hit)
+        # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
+        # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
+        # in most), for at most ``period - 1`` idle trips per ray (README lever table).
+        if period > 1:
+            done = done & ((trip & (period - 1)) == 0)
         _, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
             (done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs),
             done,
@@ -1099,7 +1108,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         else:
             _leaf_rounds(T, wd, ray, st, any_hit, False)
         cur, sp, stack, tc, te, t, ref, u, v = st[:9]
-        return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, *rs)
+        return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
 
     dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
     (t, ref), (u, v) = _split64(T, res[0]), _split64(T, res[1])

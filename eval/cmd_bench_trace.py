@@ -15,9 +15,9 @@ Statistics (from separate counting runs of the plain loop): per closest-hit ray 
 node fetches (``nodes``), child boxes tested (``boxes``, whatever the node width),
 triangle tests and loop trips, SIMD efficiency = mean loop iterations per ray / mean
 iterations per 16-lane packet (1.0 when all rays of a packet need the same number of
-trips), and which loop the closest-hit query took (``packets.use_packets`` and
-``traverse.use_persistent``: plain, "packets of k" rays per lane or persistent lanes); per
-any-hit ray the mean node fetches and triangle tests.
+trips), and which loops the closest-hit and any-hit queries took (``packets.use_packets``
+and ``traverse.use_persistent``: plain, "packets of k" rays per lane or persistent lanes);
+per any-hit ray the mean node fetches and triangle tests.
 
 A second table (wide BVHs) bounds what any traversal that fetches node data per lane
 could reach at these counts: the 64-bit gathers per ray times the cost of one lane gather
@@ -40,10 +40,17 @@ PACKET = 16  # lanes per LLVM vector on this machine (AVX-512); the CUDA warp is
 _BVH_CACHE: dict = {}  # scene key -> built BVH, so repeated benchmarks build once
 
 
-def _closest_loop(bvh, d) -> str:
-    """Which loop an evaluated closest-hit query on ``bvh`` takes (the dispatch order of
-    ``traverse._intersect``)."""
+def _loops(bvh, d) -> str:
+    """Which loops evaluated closest-hit and any-hit queries on ``bvh`` take (the dispatch
+    order of ``traverse._intersect`` and ``traverse._occluded``): "closest / any"."""
     from trbvh.drjit_kernels import packets, traverse
+
+    out = []
+    for any_hit in (False, True):
+        k = packets.use_packets(bvh, d, any_hit, False)
+        persistent = traverse.use_persistent(bvh, d, any_hit, False)
+        out.append(f"packets of {k}" if k else "persistent" if persistent else "plain")
+    return " / ".join(out)
 
     if k := packets.use_packets(bvh, d, False, False):
         return f"packets of {k}"
@@ -188,7 +195,7 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     t_m = np.asarray(theirs_c()[0])
     row["hit_agree"] = float(np.mean(np.isfinite(t_o) == np.isfinite(t_m)))
     if accel.bvh is not None:
-        row["loop"] = _closest_loop(accel.bvh, ray.d)
+        row["loop"] = _loops(accel.bvh, ray.d)
         h = traverse.intersect(
             accel.bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, counters=True, active=active
         )
@@ -310,7 +317,7 @@ def bound_table(rows: list[dict]) -> str:
 def table(rows: list[dict]) -> str:
     head = (
         "| scene | rays | closest ours Mrays/s | Mitsuba | ratio | any-hit ours | Mitsuba "
-        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | closest-hit loop "
+        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | loop (closest / any) "
         "| any-hit nodes/ray | any-hit tris/ray |"
     )
     lines = [head, "|---|---|" + "---:|" * 11 + "---|---:|---:|"]

@@ -350,7 +350,7 @@ def test_bench_trace_cli_rows(capsys):
     for r in rows:
         assert r["hit_agree"] >= 0.999 and r["mrays_ours_c"] > 0 and r["mrays_mi_a"] > 0
         assert 0 < r["simd_eff"] <= 1 and r["nodes"] > 0
-        assert r["loop"] == "plain"  # a 36-triangle tree: the plain loop
+        assert r["loop"] == "plain / plain"  # a 36-triangle tree: the plain loops
         # any hit stops at its first hit: on average less work than the closest hit
         assert 0 < r["any_nodes"] <= r["nodes"] and r["any_tris"] <= r["tris"]
         # the gather bound: 14 words per 4-wide node visit, 5 per triangle test
@@ -359,7 +359,7 @@ def test_bench_trace_cli_rows(capsys):
         assert r["bound_ratio_a"] == pytest.approx(r["bound_a"] / r["mrays_mi_a"])
     from trbvh.eval.cmd_bench_trace import bound_table, table
 
-    assert "| plain |" in table(rows)
+    assert "| plain / plain |" in table(rows)
     assert bound_table(rows).count("| cornell-box |") == 3
 
 

@@ -144,16 +144,16 @@ def _query(wb, rays, active, any_hit: bool):
     return [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "valid")]
 
 
-@pytest.mark.parametrize("step", ["combined", "rounds"])
+@pytest.mark.parametrize("step,swap", [("combined", "4"), ("combined", "1"), ("rounds", "1")])
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
-def test_persistent_lanes_match_plain_loop(n_rays, step, monkeypatch):
+def test_persistent_lanes_match_plain_loop(n_rays, step, swap, monkeypatch):
     rng = np.random.default_rng(n_rays)
     pos, idx = soup(rng, 600)
     wb = wide.collapse(median_split_bvh(pos, idx), 4)
     rays, active = _persistent_case(rng, n_rays)
     _opts(monkeypatch, persistent="0")
     plain = [_query(wb, rays, active, a) for a in (False, True)]
-    _opts(monkeypatch, persistent="1", persistent_step=step)
+    _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap)
     assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
     pers = [_query(wb, rays, active, a) for a in (False, True)]
     for a, b in zip(plain[0], pers[0], strict=True):
@@ -200,7 +200,7 @@ def test_persistent_rule(monkeypatch):
     monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
     assert traverse.use_persistent(wb, d_rand, False, False)
     assert not traverse.use_persistent(wb, d_par, False, False)  # coherent: plain loop
-    assert not traverse.use_persistent(wb, d_rand, True, False)  # any hit: plain loop
+    assert traverse.use_persistent(wb, d_rand, True, False)  # any hit too
     assert not traverse.use_persistent(wb, d_rand, False, True)  # counters: plain loop
     assert not traverse.use_persistent(binary, d_rand, False, False)
 
