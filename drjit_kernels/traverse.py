@@ -66,8 +66,9 @@ from .layout import LEAF_BIT, Bvh, scene_extent
 STACK_SIZE = 128
 # Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest found.
 # structure: "while_while" (Aila & Laine) or "combined" (one loop, node + triangle phase
-# per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes (needs
-# a WideBvh built with quantised=True); sort_rays: Morton-sort rays before tracing;
+# per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes, "0",
+# "1" or "auto" (persistent lanes only; all need a WideBvh built with quantised=True);
+# sort_rays: Morton-sort rays before tracing;
 # persistent: "0" / "1" / "auto" (see ``use_persistent``); any_order: child order of
 # any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
@@ -684,7 +685,7 @@ class _WideData:
     """The arrays of a ``WideBvh`` as one backend's types, and the traversal's static
     parameters (``leaves_first``: see ``_node_step``)."""
 
-    def __init__(self, T: _Types, wb, any_hit: bool = False) -> None:
+    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False) -> None:
         from .wide import COUNT_SHIFT
 
         self.w = wb.width
@@ -698,7 +699,11 @@ class _WideData:
         self.box, self.child = T.UInt64(wb.node_box), T.UInt32(wb.node_child)
         self.tri = T.UInt64(wb.tri)
         self.child64 = T.UInt64(wb.child64)
-        use_q = OPTS["quantised"] != "0" and wb.node_q is not None
+        # "auto": the 8-bit nodes for persistent lanes only (incoherent rays, where the
+        # halved node fetch can outweigh the decoding; camera rays measured slower). Not
+        # the default: conference +25%, kitchen -10% (README lever table).
+        mode = OPTS["quantised"]
+        use_q = wb.node_q is not None and (mode == "1" or (mode == "auto" and persistent))
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
         self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
@@ -1039,7 +1044,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     skipped by packets in which no lane has finished. Each trip then takes one combined
     node + triangle step (``OPTS["persistent_step"]``). Returns (t, ref, u, v)."""
     T = _wide_types(wb, o)
-    wd = _WideData(T, wb, any_hit)
+    wd = _WideData(T, wb, any_hit, persistent=True)
     adaptive = adaptive_scaling(wb)
     n = dr.width((o, d, tmin, tmax))
     f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]

@@ -153,11 +153,7 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     verts[:, :9] = a["ref_verts"].reshape(-1, 9)
     UInt32 = dr.uint32_array_t(type(bvh.node_bounds))
     UInt64 = dr.uint64_array_t(type(bvh.node_bounds))
-    q = (
-        UInt64(quantise(boxes, child.reshape(-1, width) != EMPTY).reshape(-1))
-        if quantised
-        else None
-    )
+    q = quantise_dr(boxes, child.reshape(-1, width) != EMPTY, UInt64) if quantised else None
     return WideBvh(
         node_q=q,
         child64=UInt64(child.view(np.uint64)),
@@ -172,6 +168,89 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
         bounds_hi=tuple(bvh.bounds_hi),
         report={"depth": len(levels_ref), "nodes": len(child) // width},
     )
+
+
+def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:
+    """``quantise`` as Dr.Jit kernels (the same record layout and the same guarantees), so
+    quantised nodes cost ~10 ms instead of ~0.5 s of numpy on a 1M-triangle scene.
+    Exponents come from float64 bits (exact ``floor``/``ceil`` of ``log2``, where numpy's
+    rounded ``log2`` may be one off next to a power of two); the plane values are
+    corrected until their float32 dequantisation bounds the child, as in ``quantise``."""
+    n, w, _ = boxes.shape
+    F32, F64 = dr.float32_array_t(UInt64), dr.float64_array_t(UInt64)
+    U32, I32 = dr.uint32_array_t(UInt64), dr.int32_array_t(UInt64)
+    # Read through gathers: an array made from numpy keeps numpy's pointer, and a
+    # contiguous load from it records that pointer's alignment in the kernel, so the
+    # kernel's hash (and the kernel cache) would depend on where numpy put the data.
+    flat = F32(np.ascontiguousarray(boxes, dtype=np.float32).reshape(-1))
+    flags = U32(np.ascontiguousarray(valid, dtype=np.uint32).reshape(-1))
+    node = dr.arange(U32, n)
+    ok_slot = [dr.gather(U32, flags, node * w + j) != 0 for j in range(w)]
+    col = lambda j, c: F64(dr.gather(F32, flat, node * (6 * w) + (6 * j + c)))  # noqa: E731
+    lo = [[col(j, k) for k in range(3)] for j in range(w)]
+    hi = [[col(j, 3 + k) for k in range(3)] for j in range(w)]
+    words = [dr.zeros(UInt64, n) for _ in range(6 * w // 8)]
+    head, bexp, bad = [], U32(0), dr.zeros(dr.mask_t(F32), n)
+    for k in range(3):
+        o = dr.full(F64, np.inf, n)
+        top = dr.full(F64, -np.inf, n)
+        for j in range(w):
+            o = dr.select(ok_slot[j], dr.minimum(o, lo[j][k]), o)
+            top = dr.select(ok_slot[j], dr.maximum(top, hi[j][k]), top)
+        ext = dr.maximum(top - o, 0.0)
+        e = _log2_ceil(dr.maximum(ext / 254.0, 1e-38), I32, UInt64)
+        e_ulp = _log2_floor(dr.maximum(dr.maximum(dr.abs(o), dr.abs(top)), 1e-38), I32, UInt64) - 23
+        e = dr.clip(dr.maximum(e, e_ulp), -126, 127)
+        sc = dr.reinterpret_array(F64, UInt64(e + 1023) << 52)  # 2^e, exact
+        o32 = F32(o)
+        down = _next_down32(o32, U32, F32)
+        o32 = dr.select(F64(o32) > o, down, o32)
+        s32 = F32(sc)
+        for j in range(w):
+            ql = dr.floor((lo[j][k] - F64(o32)) / sc)
+            qh = dr.ceil((hi[j][k] - F64(o32)) / sc)
+            for _ in range(3):
+                ql = dr.select(F64(o32 + F32(ql) * s32) > lo[j][k], ql - 1, ql)
+                qh = dr.select(F64(o32 + F32(qh) * s32) < hi[j][k], qh + 1, qh)
+            fits = (ql >= 0) & (qh <= 255)
+            fits &= (F64(o32 + F32(ql) * s32) <= lo[j][k]) & (F64(o32 + F32(qh) * s32) >= hi[j][k])
+            bad |= ok_slot[j] & ~fits
+            ql = dr.select(ok_slot[j], ql, 255.0)
+            qh = dr.select(ok_slot[j], qh, 0.0)
+            for p, q in ((k, ql), (3 + k, qh)):
+                b = p * w + j  # byte b of the planes: plane p, slot j
+                words[b // 8] |= UInt64(U32(dr.clip(q, 0, 255))) << (8 * (b % 8))
+        head.append(dr.reinterpret_array(U32, o32))
+        bexp = bexp | (U32(e + 127) << (8 * k))
+    if dr.any(bad):
+        raise ValueError("quantisation failed to bound a child box (degenerate coordinates?)")
+    rec = [UInt64(head[0]) | (UInt64(head[1]) << 32), UInt64(head[2]) | (UInt64(bexp) << 32)]
+    rec += words
+    out = dr.empty(UInt64, n * len(rec))
+    idx = dr.arange(U32, n) * len(rec)
+    for i, x in enumerate(rec):
+        dr.scatter(out, x, idx + i)
+    dr.eval(out)
+    return out
+
+
+def _log2_floor(x, I32: type, UInt64: type):
+    """floor(log2(x)) of positive normal float64 ``x``, from its exponent bits."""
+    return I32((dr.reinterpret_array(UInt64, x) >> 52) & 0x7FF) - 1023
+
+
+def _log2_ceil(x, I32: type, UInt64: type):
+    """ceil(log2(x)) of positive normal float64 ``x``: the floor, + 1 unless a power of 2."""
+    frac = dr.reinterpret_array(UInt64, x) & ((1 << 52) - 1)
+    return _log2_floor(x, I32, UInt64) + dr.select(frac != 0, 1, 0)
+
+
+def _next_down32(x, U32: type, F32: type):
+    """The float32 just below finite ``x`` (np.nextafter(x, -inf))."""
+    bits = dr.reinterpret_array(U32, x)
+    step = dr.select(x > 0, bits - 1, bits + 1)  # negative: one ulp larger in magnitude
+    return dr.select(x == 0, dr.reinterpret_array(F32, U32(0x80000001)),
+                     dr.reinterpret_array(F32, step))  # fmt: skip
 
 
 def _f32_sum(o: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:

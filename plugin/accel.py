@@ -31,8 +31,9 @@ from trbvh.drjit_kernels.wide import WideBvh, collapse
 from .triangles import SceneTriangles, scene_triangles
 
 # The traversal the benchmark (``trbvh bench-trace``, issue 4) found fastest: binary BVHs
-# are collapsed to this width (0: trace the binary BVH); 8-bit quantised nodes measured
-# neutral (see issue4_levers.md), so exact float boxes are kept.
+# are collapsed to this width (0: trace the binary BVH). 8-bit quantised nodes for the
+# persistent lanes (``traverse.OPTS["quantised"] = "auto"``) won on some scenes and lost
+# on others (README lever table), so exact float boxes alone are kept.
 DEFAULT_WIDTH = 4
 DEFAULT_QUANTISED = False
 

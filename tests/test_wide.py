@@ -79,10 +79,13 @@ def test_wide_watertight(w, q):
     assert occluded(wb, rays).all()
 
 
-def test_quantised_boxes_are_conservative():
-    """Far-from-origin, thin and flat boxes: the dequantised box contains the exact one."""
-    rng = np.random.default_rng(4)
-    n, w = 300, 4
+@pytest.mark.parametrize("impl", ["numpy", "drjit"])
+@pytest.mark.parametrize("w", [4, 8])
+def test_quantised_boxes_are_conservative(impl, w):
+    """Far-from-origin, thin and flat boxes: the dequantised box contains the exact one;
+    the Dr.Jit kernels (``quantise_dr``, what ``collapse`` uses) give numpy's records."""
+    rng = np.random.default_rng(4 + w)
+    n = 300
     lo = rng.normal(0, 1, (n, w, 3)) * 10.0 ** rng.integers(-3, 6, (n, 1, 1))
     ext = np.abs(rng.normal(0, 1, (n, w, 3))) * 10.0 ** rng.integers(-8, 2, (n, 1, 1))
     ext[::7, :, 1] = 0  # flat boxes
@@ -90,6 +93,12 @@ def test_quantised_boxes_are_conservative():
     valid = rng.uniform(size=(n, w)) < 0.8
     valid[:, 0] = True
     rec = wide.quantise(boxes, valid)
+    if impl == "drjit":
+        from drjit.llvm import UInt64
+
+        got = np.asarray(wide.quantise_dr(boxes, valid, UInt64)).reshape(rec.shape)
+        assert np.array_equal(got, rec)
+        rec = got
     head = rec[:, :2].copy().view(np.uint32)
     o = head[:, :3].view(np.float32)
     e = np.stack([(head[:, 3] >> (8 * k)) & 0xFF for k in range(3)], 1).astype(np.int64) - 127
@@ -147,13 +156,15 @@ def _query(wb, rays, active, any_hit: bool):
 @pytest.mark.parametrize("step,swap", [("combined", "4"), ("combined", "1"), ("rounds", "1")])
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
 def test_persistent_lanes_match_plain_loop(n_rays, step, swap, monkeypatch):
+    # The tree has quantised nodes, and with quantised="auto" the persistent lanes read
+    # them while the plain loop reads the float boxes: conservative boxes, the same hits.
     rng = np.random.default_rng(n_rays)
     pos, idx = soup(rng, 600)
-    wb = wide.collapse(median_split_bvh(pos, idx), 4)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
     rays, active = _persistent_case(rng, n_rays)
     _opts(monkeypatch, persistent="0")
     plain = [_query(wb, rays, active, a) for a in (False, True)]
-    _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap)
+    _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap, quantised="auto")
     assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
     pers = [_query(wb, rays, active, a) for a in (False, True)]
     for a, b in zip(plain[0], pers[0], strict=True):
