@@ -20,6 +20,8 @@ triangles at the same ``t`` the one found first wins, and the visiting order may
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import drjit as dr
 
 from . import traverse as tv
@@ -32,7 +34,9 @@ K_DEFAULT = 2  # rays per lane under "auto" (README lever table: 2 beat 4 and 8)
 MIN_NODES = 4096
 
 
-def use_packets(wb, d, any_hit: bool, counters: bool) -> int:
+def use_packets(
+    wb, d, any_hit: bool, counters: bool, coherence: Callable[[], float] | None = None
+) -> int:
     """Rays per lane for an evaluated query on ``wb`` (0: use the per-ray loops).
 
     ``traverse.OPTS["packets"]``: "0" never, "K" always with K rays per lane, "auto":
@@ -42,7 +46,7 @@ def use_packets(wb, d, any_hit: bool, counters: bool) -> int:
     conference and kitchen 1.1-1.35x the per-ray loop, museum-composite level; any hit
     0.6-1.0x (a packet waits for its last ray's occluder), incoherent rays 0.7-0.8x.
     Never inside symbolic loops (an integrator traces one ray per lane) nor with
-    counters (they are per ray)."""
+    counters (they are per ray). ``coherence``: as in ``traverse.use_persistent``."""
     mode = tv.OPTS["packets"]
     if mode == "0" or counters or dr.flag(dr.JitFlag.SymbolicScope):
         return 0
@@ -54,7 +58,8 @@ def use_packets(wb, d, any_hit: bool, counters: bool) -> int:
         return 0
     if dr.width(wb.node_child) // wb.width < MIN_NODES:
         return 0
-    return K_DEFAULT if tv.packet_coherence(d) >= tv.COHERENT else 0
+    coherent = (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT
+    return K_DEFAULT if coherent else 0
 
 
 class _Packet:
@@ -119,6 +124,7 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
     from .wide import EMPTY
 
     cur = st[0]
+    tops = tv._early_tops(T, wd, st[2], st[1], in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     w = wd.w
     # Every ray of a packet has ray 0's direction signs (``_Packet``): one octant fetch.
@@ -134,7 +140,6 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
             seen[j] = seen[j] | hr
             keys[j] = dr.select(hr & (tn[j] < keys[j]), tn[j], keys[j])
     hits = [a & b for a, b in zip(hits, seen, strict=True)]
-    tops = tv._tops(T, wd, st[2], st[1], in_node) if tv.OPTS["pop"] != "late" else None
     s = [*st, None, None, None]  # t, nn, nb: unused by _descend
     tv._descend(T, wd, s, in_node, inner, hits, keys, kids, tops)
     st[:] = s[:5]

@@ -54,7 +54,9 @@ ray (all loops together).
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -478,15 +480,16 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
     nodes fetched, ``boxes`` = child boxes tested (2 per binary node, the non-empty slots
     of a wide one), ``tris`` = ray/triangle tests, ``iters`` = loop trips of the ray.
     """
-    if isinstance(bvh, Bvh):
+    loop, k = query_loop(bvh, d, False, counters)
+    if loop == "binary":
         T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
             bvh, o, d, tmin, tmax, False, counters, active
         )
         nb = nn * 2 if counters else None
-    elif k := _packets().use_packets(bvh, d, False, counters):
+    elif loop == "packets":
         T, (t, ref, u, v) = _packets().trace_packets(bvh, o, d, tmin, tmax, False, k, active)
         nn = nb = nt = ni = None
-    elif use_persistent(bvh, d, False, counters):
+    elif loop == "persistent":
         T, (t, ref, u, v) = _traverse_persistent(bvh, o, d, tmin, tmax, False, active)
         nn = nb = nt = ni = None
     else:
@@ -529,15 +532,31 @@ def _packets():
     return packets
 
 
-def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
+def query_loop(bvh, d, any_hit: bool, counters: bool) -> tuple[str, int]:
+    """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane:
+    "binary" (a ``layout.Bvh``), "packets" (``packets.use_packets``), "persistent"
+    (``use_persistent``) or "plain". The one place the dispatch order lives; the two
+    rules share one read of ``packet_coherence``."""
     if isinstance(bvh, Bvh):
+        return "binary", 1
+    coherence = functools.cache(lambda: packet_coherence(d))
+    if k := _packets().use_packets(bvh, d, any_hit, counters, coherence):
+        return "packets", k
+    if use_persistent(bvh, d, any_hit, counters, coherence):
+        return "persistent", 1
+    return "plain", 1
+
+
+def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
+    loop, k = query_loop(bvh, d, True, counters)
+    if loop == "binary":
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
             bvh, o, d, tmin, tmax, True, counters, active
         )
-    elif k := _packets().use_packets(bvh, d, True, counters):
+    elif loop == "packets":
         _, (_, ref, _, _) = _packets().trace_packets(bvh, o, d, tmin, tmax, True, k, active)
         nn = nt = None
-    elif use_persistent(bvh, d, True, counters):
+    elif loop == "persistent":
         _, (_, ref, _, _) = _traverse_persistent(bvh, o, d, tmin, tmax, True, active)
         nn = nt = None
     else:
@@ -728,7 +747,7 @@ def _node_step(
 
     cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
-    tops = _tops(T, wd, stack, sp, in_node) if OPTS["pop"] == "early" else None
+    tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (T.UInt32(0), True) if root else (cur, inner)
     if wd.nq is not None:
@@ -809,6 +828,12 @@ def _descend(
         popped = nxt
         sp = dr.select(leaf & (sp > 0), sp - 1, sp)
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
+
+
+def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):
+    """``_tops`` at the start of a node visit when ``OPTS["pop"]`` is "early", else None
+    (``_descend`` then pops after the box tests)."""
+    return _tops(T, wd, stack, sp, mask) if OPTS["pop"] == "early" else None
 
 
 def _tops(T: _Types, wd: _WideData, stack, sp, mask):
@@ -972,7 +997,9 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     return T, out
 
 
-def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
+def use_persistent(
+    bvh, d, any_hit: bool, counters: bool, coherence: Callable[[], float] | None = None
+) -> bool:
     """Whether a query on ``bvh`` takes the persistent-lane path (``_traverse_persistent``).
 
     Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
@@ -984,7 +1011,8 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
     random rays 1.0-1.5x on conference, kitchen, museum-composite; any hit 1.15-1.5x on
     conference and museum-composite, kitchen 0.9-1.1x; camera rays 0.7x (their packets
     are already coherent) and the Cornell box ~0.7x (short rays: the swap costs as much
-    as the traversal), hence the "auto" rule."""
+    as the traversal), hence the "auto" rule. ``coherence``: returns
+    ``packet_coherence(d)``, read only if the rule needs it (``query_loop`` shares it)."""
     mode = OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -997,7 +1025,7 @@ def use_persistent(bvh, d, any_hit: bool, counters: bool) -> bool:
     if dr.width(d[0]) < 4 * PACKET:
         return False
     big = dr.width(bvh.node_child) // bvh.width >= PERSISTENT_MIN_NODES
-    return big and packet_coherence(d) < COHERENT
+    return big and (coherence or (lambda: packet_coherence(d)))() < COHERENT
 
 
 COHERENCE_SAMPLE = 2048  # packets that packet_coherence reads (32K rays)

@@ -36,6 +36,7 @@ from typing import Any
 import drjit as dr
 import numpy as np
 
+from .backend import scatter_group
 from .layout import LEAF_BIT, Bvh, scene_extent
 from .work_tree import area_scale_for
 
@@ -222,15 +223,14 @@ def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:
                 words[b // 8] |= UInt64(U32(dr.clip(q, 0, 255))) << (8 * (b % 8))
         head.append(dr.reinterpret_array(U32, o32))
         bexp = bexp | (U32(e + 127) << (8 * k))
-    if dr.any(bad):
-        raise ValueError("quantisation failed to bound a child box (degenerate coordinates?)")
     rec = [UInt64(head[0]) | (UInt64(head[1]) << 32), UInt64(head[2]) | (UInt64(bexp) << 32)]
     rec += words
     out = dr.empty(UInt64, n * len(rec))
-    idx = dr.arange(U32, n) * len(rec)
-    for i, x in enumerate(rec):
-        dr.scatter(out, x, idx + i)
-    dr.eval(out)
+    writes = [(out, x, node * len(rec) + i) for i, x in enumerate(rec)]
+    scatter_group(writes, node != 0xFFFFFFFF, label="trbvh_quantise")  # per-lane mask
+    dr.eval(out, bad)  # the records and the check in one kernel
+    if dr.any(bad):
+        raise ValueError("quantisation failed to bound a child box (degenerate coordinates?)")
     return out
 
 

@@ -15,8 +15,8 @@ Statistics (from separate counting runs of the plain loop): per closest-hit ray 
 node fetches (``nodes``), child boxes tested (``boxes``, whatever the node width),
 triangle tests and loop trips, SIMD efficiency = mean loop iterations per ray / mean
 iterations per 16-lane packet (1.0 when all rays of a packet need the same number of
-trips), and which loops the closest-hit and any-hit queries took (``packets.use_packets``
-and ``traverse.use_persistent``: plain, "packets of k" rays per lane or persistent lanes);
+trips), and which loops the closest-hit and any-hit queries took (``traverse.query_loop``:
+plain, "packets of k" rays per lane or persistent lanes);
 per any-hit ray the mean node fetches and triangle tests.
 
 A second table (wide BVHs) bounds what any traversal that fetches node data per lane
@@ -41,20 +41,15 @@ _BVH_CACHE: dict = {}  # scene key -> built BVH, so repeated benchmarks build on
 
 
 def _loops(bvh, d) -> str:
-    """Which loops evaluated closest-hit and any-hit queries on ``bvh`` take (the dispatch
-    order of ``traverse._intersect`` and ``traverse._occluded``): "closest / any"."""
-    from trbvh.drjit_kernels import packets, traverse
+    """Which loops evaluated closest-hit and any-hit queries on ``bvh`` take
+    (``traverse.query_loop``): "closest / any"."""
+    from trbvh.drjit_kernels import traverse
 
     out = []
     for any_hit in (False, True):
-        k = packets.use_packets(bvh, d, any_hit, False)
-        persistent = traverse.use_persistent(bvh, d, any_hit, False)
-        out.append(f"packets of {k}" if k else "persistent" if persistent else "plain")
+        loop, k = traverse.query_loop(bvh, d, any_hit, False)
+        out.append(f"packets of {k}" if loop == "packets" else loop)
     return " / ".join(out)
-
-    if k := packets.use_packets(bvh, d, False, False):
-        return f"packets of {k}"
-    return "persistent" if traverse.use_persistent(bvh, d, False, False) else "plain"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

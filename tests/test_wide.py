@@ -401,3 +401,27 @@ def test_packet_coherence_samples_spread_packets():
     u = d.reshape(-1, 16, 3) / np.linalg.norm(d, axis=1).reshape(-1, 16, 1)
     want = np.linalg.norm(u.mean(1), axis=1).mean()  # every packet
     assert got == pytest.approx(want, abs=0.02) and 0.4 < got < 0.7
+
+
+def test_query_loop_reads_the_coherence_once(monkeypatch):
+    """``traverse.query_loop`` is the dispatch order (binary, packets, persistent, plain),
+    and its two rules share one read of the coherence statistic."""
+    from trbvh.drjit_kernels import packets
+
+    rng = np.random.default_rng(5)
+    binary = median_split_bvh(*soup(rng, 50))
+    wb = wide.collapse(binary, 4)
+    cam, rand = _camera_rays(4096), random_rays(rng, 4096)
+    d_cam = [Float(cam[:, 3 + k]) for k in range(3)]
+    d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
+    monkeypatch.setattr(packets, "MIN_NODES", 1)
+    monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
+    reads = []
+    real = traverse.packet_coherence
+    monkeypatch.setattr(traverse, "packet_coherence", lambda d: reads.append(1) or real(d))
+    assert traverse.query_loop(wb, d_rand, False, False) == ("persistent", 1)
+    assert len(reads) == 1  # packets' rule read it, the persistent rule reused it
+    assert traverse.query_loop(wb, d_cam, False, False) == ("packets", packets.K_DEFAULT)
+    assert traverse.query_loop(wb, d_cam, True, False) == ("plain", 1)
+    assert traverse.query_loop(wb, d_rand, False, True) == ("plain", 1)  # counters
+    assert traverse.query_loop(binary, d_rand, False, False) == ("binary", 1)
