@@ -44,8 +44,10 @@ queries on incoherent rays take persistent lanes (``use_persistent``,
 ``_traverse_persistent``): a shared ray queue keeps every lane of a packet busy, each trip
 one node and one triangle step (the combined loop: with the queue refilling lanes, a
 while-while round's waits cost more than they save); on coherent rays in large trees they
-take two rays per lane (``packets``). Calls inside symbolic loops (Mitsuba integrators)
-use the plain loop.
+take two rays per lane (``packets``). Evaluated any-hit queries on large batches first
+share occluders between rays (``occluders``: a sample of leaders traced, the rest tested
+against their occluders, and only the undecided traced), where a cost model expects it
+to pay. Calls inside symbolic loops (Mitsuba integrators) use the plain loop.
 ``OPTS`` holds the lever switches the benchmark compares (README lever table).
 Counters: ``nodes`` = node fetches, ``boxes`` = child boxes tested (2 per binary node,
 non-empty slots of a wide one), ``tris`` = triangle tests, ``iters`` = loop trips of the
@@ -82,7 +84,9 @@ STACK_SIZE = 128
 # entries read before a node visit, so pops are selects) or "late" (read after the box
 # tests); persistent_step: the persistent loop's trip, "combined" (``_combined_step``)
 # or "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes
-# whose ray is done take the next one every this many trips (a power of two).
+# whose ray is done take the next one every this many trips (a power of two);
+# occluders: any hit through the neighbouring rays' occluders, "0" / "K" (every K-th
+# ray a leader) / "auto" (``occluders.use_occluders``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -97,6 +101,7 @@ OPTS = {
     "pop": "early",
     "persistent_step": "combined",
     "swap_every": "4",
+    "occluders": "auto",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -447,12 +452,15 @@ def intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hit
     return _intersect(bvh, o, d, tmin, tmax, counters, active)
 
 
-def _gather_rays(perm, o, d, tmin, tmax, active):
-    n = dr.width(perm)
+def _gather_rays(idx, o, d, tmin, tmax, active):
+    """The rays ``idx`` (a permutation or a subset) as (o, d, tmin, tmax, active)."""
+    n = dr.width((o, d, tmin, tmax))  # broadcast inputs first: gather reads an array
     Float = type(o[0])
-    g = lambda x: dr.gather(type(x), x + dr.zeros(type(x), n), perm)  # noqa: E731
+    # Widen broadcast inputs only: x + 0 would copy every full-width array first.
+    full = lambda x: x if dr.width(x) == n else dr.select(True, x, dr.zeros(type(x), n))  # noqa: E731
+    g = lambda x: dr.gather(type(x), full(x), idx)  # noqa: E731
     Bool = dr.mask_t(Float)
-    act = dr.gather(Bool, Bool(active) | dr.zeros(Bool, n), perm)
+    act = dr.gather(Bool, full(Bool(active)), idx)
     return ([g(Float(o[k])) for k in range(3)], [g(Float(d[k])) for k in range(3)],
             g(Float(tmin)), g(Float(tmax)), act)  # fmt: skip
 
@@ -532,14 +540,24 @@ def _packets():
     return packets
 
 
-def query_loop(bvh, d, any_hit: bool, counters: bool) -> tuple[str, int]:
-    """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane:
-    "binary" (a ``layout.Bvh``), "packets" (``packets.use_packets``), "persistent"
-    (``use_persistent``) or "plain". The one place the dispatch order lives; the two
-    rules share one read of ``packet_coherence``."""
+def _occluders():
+    from . import occluders  # imports this module: a late import avoids the cycle
+
+    return occluders
+
+
+def query_loop(bvh, d, any_hit: bool, counters: bool, occluders: bool = True) -> tuple[str, int]:
+    """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane
+    (leader stride for "occluders"): "binary" (a ``layout.Bvh``), "occluders" (any hit,
+    ``occluders.use_occluders``, unless ``occluders`` is False), "packets"
+    (``packets.use_packets``), "persistent" (``use_persistent``) or "plain". The one place
+    the dispatch order lives; the rules share one read of ``packet_coherence``."""
     if isinstance(bvh, Bvh):
         return "binary", 1
     coherence = functools.cache(lambda: packet_coherence(d))
+    if any_hit and occluders:
+        if stride := _occluders().use_occluders(bvh, d, counters):
+            return "occluders", stride
     if k := _packets().use_packets(bvh, d, any_hit, counters, coherence):
         return "packets", k
     if use_persistent(bvh, d, any_hit, counters, coherence):
@@ -548,23 +566,41 @@ def query_loop(bvh, d, any_hit: bool, counters: bool) -> tuple[str, int]:
 
 
 def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
-    loop, k = query_loop(bvh, d, True, counters)
+    ref, nn, nt = _occluded_refs(bvh, o, d, tmin, tmax, counters, active)
+    hit = ref != NONE
+    return (hit, nn, nt) if counters else hit
+
+
+def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True, check=True):
+    """(ref, nodes, tris) of an any-hit query: the reference of a triangle hit (NONE where
+    none is) and the counters (None without ``counters``). ``occluders``: as in
+    ``query_loop``; ``check``: run the shared-occluder path's cost model under "auto"
+    (``occluders.occluded_refs``)."""
+    loop, k = query_loop(bvh, d, True, counters, occluders)
+    if loop == "occluders":
+
+        def trace(o, d, tmin, tmax, active):
+            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False)[0]
+
+        check = OPTS["occluders"] == "auto"
+        ref = _occluders().occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
+        if ref is not None:
+            return ref, None, None
+        loop, k = query_loop(bvh, d, True, counters, False)
+    nn = nt = None
     if loop == "binary":
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
             bvh, o, d, tmin, tmax, True, counters, active
         )
     elif loop == "packets":
         _, (_, ref, _, _) = _packets().trace_packets(bvh, o, d, tmin, tmax, True, k, active)
-        nn = nt = None
     elif loop == "persistent":
         _, (_, ref, _, _) = _traverse_persistent(bvh, o, d, tmin, tmax, True, active)
-        nn = nt = None
     else:
         _, (_, _, _, _, _, _, ref, _, _, nn, _, nt, _) = _traverse_wide(
             bvh, o, d, tmin, tmax, True, counters, active
         )
-    hit = ref != NONE
-    return (hit, nn, nt) if counters else hit
+    return ref, nn, nt
 
 
 # -- wide BVH (``wide.WideBvh``) ------------------------------------------------------

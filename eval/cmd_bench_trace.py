@@ -40,15 +40,21 @@ PACKET = 16  # lanes per LLVM vector on this machine (AVX-512); the CUDA warp is
 _BVH_CACHE: dict = {}  # scene key -> built BVH, so repeated benchmarks build once
 
 
-def _loops(bvh, d) -> str:
+def _loops(bvh, ray) -> str:
     """Which loops evaluated closest-hit and any-hit queries on ``bvh`` take
-    (``traverse.query_loop``): "closest / any"."""
-    from trbvh.drjit_kernels import traverse
+    (``traverse.query_loop``): "closest / any"; an any-hit query that the shared-occluder
+    path's cost model turns down shows the loop it traces with instead."""
+    import mitsuba as mi
+    from trbvh.drjit_kernels import occluders, traverse
 
     out = []
     for any_hit in (False, True):
-        loop, k = traverse.query_loop(bvh, d, any_hit, False)
-        out.append(f"packets of {k}" if loop == "packets" else loop)
+        loop, k = traverse.query_loop(bvh, ray.d, any_hit, False)
+        if loop == "occluders" and traverse.OPTS["occluders"] == "auto":
+            args = (bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, k)
+            if not occluders.takes_passes(*args):
+                loop, k = traverse.query_loop(bvh, ray.d, any_hit, False, occluders=False)
+        out.append({"packets": f"packets of {k}", "occluders": "shared occluders"}.get(loop, loop))
     return " / ".join(out)
 
 
@@ -190,7 +196,7 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     t_m = np.asarray(theirs_c()[0])
     row["hit_agree"] = float(np.mean(np.isfinite(t_o) == np.isfinite(t_m)))
     if accel.bvh is not None:
-        row["loop"] = _loops(accel.bvh, ray.d)
+        row["loop"] = _loops(accel.bvh, ray)
         h = traverse.intersect(
             accel.bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, counters=True, active=active
         )

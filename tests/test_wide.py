@@ -404,8 +404,9 @@ def test_packet_coherence_samples_spread_packets():
 
 
 def test_query_loop_reads_the_coherence_once(monkeypatch):
-    """``traverse.query_loop`` is the dispatch order (binary, packets, persistent, plain),
-    and its two rules share one read of the coherence statistic."""
+    """``traverse.query_loop`` is the dispatch order (binary, shared occluders for any
+    hit, packets, persistent, plain), and its rules share one read of the coherence
+    statistic."""
     from trbvh.drjit_kernels import packets
 
     rng = np.random.default_rng(5)
@@ -425,3 +426,11 @@ def test_query_loop_reads_the_coherence_once(monkeypatch):
     assert traverse.query_loop(wb, d_cam, True, False) == ("plain", 1)
     assert traverse.query_loop(wb, d_rand, False, True) == ("plain", 1)  # counters
     assert traverse.query_loop(binary, d_rand, False, False) == ("binary", 1)
+    # Any hit on enough rays shares occluders first, unless told not to.
+    from trbvh.drjit_kernels import occluders
+
+    monkeypatch.setattr(occluders, "MIN_NODES", 1)
+    monkeypatch.setattr(occluders, "MIN_RAYS", 4096)
+    assert traverse.query_loop(wb, d_cam, True, False) == ("occluders", occluders.STRIDE_DEFAULT)
+    assert traverse.query_loop(wb, d_rand, True, False, occluders=False) == ("persistent", 1)
+    assert traverse.query_loop(wb, d_cam, False, False)[0] == "packets"  # closest hit

@@ -1,0 +1,231 @@
+"""Any hit through the occluders other rays of the batch stopped at.
+
+An any-hit query may stop at *any* triangle the ray hits in ``[tmin, tmax)``, not only
+the nearest, so a triangle that occludes one ray is a candidate for the others: Haines &
+Greenberg's shadow cache (1986), applied across a batch instead of along a sequence.
+Embree's 16-ray packets share each node fetch among coherent rays; Dr.Jit has no
+packet-uniform load (``packets`` module docstring), so here rays share *results*:
+
+1. every ``stride``-th ray (a *leader*) is traced (through this path again while there
+   are enough of them), and the triangle it stopped at is kept;
+2. every other ray tests the occluders of the two leaders around it (neighbours in the
+   batch: neighbouring pixels for camera rays), then the ``POPULAR`` triangles that most
+   leaders stopped at (walls, floors: the occluders of rays from all over the scene),
+   most popular first, in a loop that a packet leaves once its lanes are decided;
+3. only the rays that no test hits are traced in full, compacted.
+
+The result is exactly the full traversal's: a test that hits is a hit of the ray (the
+same watertight test the traversal uses, on the whole triangle, within the ray's
+``[tmin, tmax)``), and a ray no test decides is traced in full. What changes is the
+cost: on conference, kitchen and museum-composite's camera, diffuse and random rays,
+35-97% of the non-leaders are decided by the neighbours' occluders and 80-100% by 16
+popular ones (one-off measurement), two to eighteen triangle tests instead of a traversal.
+Where few leaders are occluded (rays that mostly reach ``tmax``), the tests are skipped
+and the rest is traced in full: the leaders' pass and a compaction are the whole
+overhead then.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import drjit as dr
+import numpy as np
+
+from . import traverse as tv
+
+NONE = tv.NONE
+STRIDE_DEFAULT = 8  # every 8th ray a leader under "auto" (README lever table)
+MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
+MIN_RAYS = 1 << 16  # "auto": fewer rays trace in full (the passes' fixed costs)
+POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
+MIN_OCCLUDED = 0.25  # fewer occluded leaders than this: no tests, the rest traced in full
+
+
+def use_occluders(wb, d, counters: bool) -> int:
+    """Leader stride for an evaluated any-hit query on ``wb`` (0: no shared occluders).
+
+    ``traverse.OPTS["occluders"]``: "0" never, "K" every K-th ray a leader wherever
+    there are at least ``2 K`` rays, "auto": ``STRIDE_DEFAULT`` for at least ``MIN_RAYS``
+    rays in trees of at least ``MIN_NODES`` wide nodes. Never with counters (they count
+    one traversal per ray), inside symbolic loops (an integrator's lanes are its rays:
+    there is no batch to share across) or while freezing (the passes read sizes back)."""
+    mode = tv.OPTS["occluders"]
+    if mode == "0" or counters or dr.flag(dr.JitFlag.SymbolicScope):
+        return 0
+    if dr.flag(dr.JitFlag.FreezingScope):
+        return 0
+    if mode != "auto":
+        stride = int(mode)
+        return stride if stride > 1 and dr.width(d[0]) >= 2 * stride else 0
+    if dr.width(d[0]) < MIN_RAYS or dr.width(wb.node_child) // wb.width < MIN_NODES:
+        return 0
+    return STRIDE_DEFAULT
+
+
+def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=True):
+    """Any hit of every ray through the leaders' occluders (module docstring): the
+    leaf-order reference of a triangle each ray hits (NONE where none is), or None where
+    ``check`` is set and the cost model (``_worth_it``) expects the passes to cost more
+    than they save; the caller then traces every ray itself.
+
+    Levels: level 0 is every ray, level ``l + 1`` every ``stride``-th ray of level ``l``
+    (its leaders), down to a level too small for leaders of its own (``use_occluders``),
+    which is traced in full, with counters where ``check`` is set: they are the cost
+    model's sample. Each level above is then decided from the one below it.
+    ``trace(o, d, tmin, tmax, active)`` traces a subset in full and returns its
+    references."""
+    T = tv._wide_types(wb, o)
+    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
+    if check:
+        lref = _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0])
+        if lref is None:
+            return None
+    else:
+        lref = trace(*rays(len(sizes) - 1))
+    for level in range(len(sizes) - 2, -1, -1):
+        lref = _level(T, wb, rays(level), lref, stride, trace)
+    return lref
+
+
+def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
+    """Whether ``occluded_refs`` with ``check`` takes the passes on these rays (what the
+    cost model says; for reports: it traces the sample level once more)."""
+    T = tv._wide_types(wb, o)
+    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
+    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0]) is not None
+
+
+def _levels(T, wb, rays: tuple, stride: int) -> tuple:
+    """(the levels' ray counts, level -> its rays): level 0 is ``rays``, level ``l + 1``
+    every ``stride``-th ray of level ``l``, down to the first level too small to have
+    leaders of its own (``use_occluders``)."""
+    sizes = [dr.width(rays[:4])]
+    while use_occluders(wb, [dr.zeros(T.Float, sizes[-1])], False) and sizes[-1] > 1:
+        sizes.append((sizes[-1] + stride - 1) // stride)
+
+    def level(j: int) -> tuple:
+        idx = dr.arange(T.UInt32, sizes[j]) * stride**j
+        return tv._gather_rays(idx, *rays) if j else rays
+
+    return sizes, level
+
+
+def _sample(T, wb, bottom: tuple, stride: int, n: int):
+    """The bottom level's references, traced with counters, or None where the cost
+    model (``_worth_it``) turns the passes down for the batch of ``n`` rays."""
+    bo, bd, b0, b1, bact = bottom
+    ref, nodes, tris = tv._occluded_refs(wb, bo, bd, b0, b1, True, bact, False)
+    return ref if _worth_it(T, wb, bottom, ref, nodes, tris, stride, n) else None
+
+
+def _level(T, wb, rays: tuple, lref, stride: int, trace: Callable):
+    """References of ``rays`` (o, d, tmin, tmax, active) whose every ``stride``-th ray
+    is a leader with reference ``lref``: the followers test their two leaders' occluders
+    and the popular ones, and the rest is traced."""
+    n = dr.width(rays[:4])
+    idx = dr.arange(T.UInt32, n)
+    ray, t1, ok = _rays(T, wb, *rays)
+    own = idx // stride
+    last = dr.width(lref) - 1
+    nbrs = [dr.gather(T.UInt32, lref, j) for j in (own, dr.minimum(own + 1, last))]
+    ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
+    _, ref = _test_popular(T, ray, t1, ok, ref, *_popular(T, wb, lref))
+    dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
+    rest = dr.compress(ok & ((idx % stride) != 0) & (ref == NONE))
+    if dr.width(rest):
+        dr.scatter(ref, trace(*tv._gather_rays(rest, *rays)), rest)
+    return ref
+
+
+def _rays(T, wb, o, d, tmin, tmax, active) -> tuple:
+    """(``traverse._Ray``, tmax as a full Float, the traceable lanes)."""
+    ray = tv._Ray(T, o, d, tmin, adaptive=tv.adaptive_scaling(wb))
+    t1 = T.Float(tmax) + dr.zeros(T.Float, dr.width((o, d, tmin, tmax)))
+    return ray, t1, tv._ray_ok(T, ray, d, t1, active)
+
+
+def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
+    """``ref`` with each candidate reference of ``cands`` tested, in order, where ``ok``
+    and still NONE."""
+    tri = T.UInt64(wb.tri)
+    for cand in cands:
+        test = ok & (ref == NONE) & (cand != NONE)
+        hit, *_ = tv._wide_triangle(T, tri, ray, cand, t1, test)
+        ref = dr.select(hit, cand, ref)
+    return ref
+
+
+def _test_popular(T, ray, t1, ok, ref, ptri, pref):
+    """(tests made, ``ref``) with the popular triangles (``_popular``) tested, most
+    popular first, where ``ok`` and still NONE. A loop, so a packet stops once all its
+    lanes are decided."""
+
+    def cond(m, ref):
+        return ok & (ref == NONE) & (m < POPULAR)
+
+    def body(m, ref):
+        hit, *_ = tv._wide_triangle(T, ptri, ray, m, t1, cond(m, ref))
+        return m + 1, dr.select(hit, dr.gather(T.UInt32, pref, m), ref)
+
+    m = dr.zeros(T.UInt32, dr.width(ref))
+    return dr.while_loop((m, ref), cond, body, label="trbvh_popular")
+
+
+def _popular(T, wb, lref):
+    """The ``POPULAR`` triangles that most leaders stopped at, as (5 words each in the
+    layout of ``wb.tri``, their references), padded with a degenerate triangle (never
+    hit) and NONE."""
+    r = np.asarray(lref)
+    vals, counts = np.unique(r[r != NONE], return_counts=True)
+    top = np.full(POPULAR, NONE, np.uint32)
+    best = vals[np.argsort(-counts, kind="stable")[:POPULAR]]
+    top[: len(best)] = best
+    # Read through a gather: a kernel loading a numpy-backed array directly records its
+    # alignment and would recompile on every call (docs/platform-findings.md).
+    j = dr.arange(T.UInt32, 5 * POPULAR)
+    pref = dr.gather(T.UInt32, T.UInt32(top), j // 5)
+    ptri = dr.gather(T.UInt64, T.UInt64(wb.tri), 5 * pref + j % 5, pref != NONE)
+    pref = dr.gather(T.UInt32, pref, dr.arange(T.UInt32, POPULAR) * 5)
+    dr.eval(ptri, pref)
+    return ptri, pref
+
+
+# The cost model of ``_worth_it``, in ns per ray (measured here: 2-core LLVM, 16 lanes).
+# A full traversal costs UNIT_NS per triangle test and NODE_TESTS tests per node visit
+# (a 4-wide node visit is ~3x a triangle test's instructions); incoherent packets cost
+# about twice as much per step (divergence, cache misses: conference, kitchen,
+# museum-composite any hit, 5.6-13 ns against 2.8-3.3 for camera rays). A shared-
+# occluder test costs TEST_NS (one 1M-ray kernel of 18 tests: 22 ms). The undecided
+# rays are the hard ones, traced compacted (RESIDUAL: 1.5x a mean ray); the passes'
+# fixed cost (three more traced loops, two compactions, a read-back) is PASS_NS.
+UNIT_NS = {True: 3.0, False: 6.0}
+NODE_TESTS = 3.0
+TEST_NS = 1.2
+RESIDUAL = 1.5
+PASS_NS = 8e6
+GAIN = 0.9  # take the passes where they promise at least a 10% saving
+SAMPLE_BLOCKS = 128
+
+
+def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int) -> bool:
+    """Whether the passes should pay on a batch of ``n`` rays, from its sample ``rays``
+    (the bottom level: every ``stride**L``-th ray) traced in full with counters
+    (``ref``, ``nodes``, ``tris``): the cost of a traversal from the counters, the share
+    the shared occluders decide from the popular ones tested on the sample (the
+    neighbours' occluders, which the sample cannot replay, only add to it)."""
+    dr.eval(ref, nodes, tris)  # one kernel: outputs read apart would each rerun the loop
+    ray, t1, ok = _rays(T, wb, *rays)
+    tested, got = _test_popular(T, ray, t1, ok, dr.full(T.UInt32, NONE, dr.width(ref)),
+                                *_popular(T, wb, ref))  # fmt: skip
+    coherent = tv.packet_coherence(rays[1]) >= tv.COHERENT
+    got = got != NONE
+    dr.eval(ok, got, tested)
+    ok, got, m, nodes, tris = (np.asarray(x) for x in (ok, got, tested, nodes, tris))
+    if not ok.any():
+        return False
+    full = UNIT_NS[coherent] * float(NODE_TESTS * nodes[ok].mean() + tris[ok].mean())
+    decided = float(got[ok].mean())
+    tests = 2.0 + float(m[ok].mean())  # the two neighbours' occluders, then the loop
+    cached = full / stride + TEST_NS * tests + (1 - decided) * RESIDUAL * full + PASS_NS / n
+    return cached < GAIN * full

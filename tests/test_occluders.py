@@ -1,0 +1,143 @@
+"""Any hit through shared occluders (``drjit_kernels.occluders``): the same answers as the
+per-ray traversal, decided mostly without it, and the rule and cost model that pick it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from drjit.llvm import Array3f, Bool, Float
+from test_traverse import random_rays, soup
+from test_wide import _camera_rays, _opts, _persistent_case
+from trbvh.drjit_kernels import occluders, traverse, wide
+from trbvh.drjit_kernels.build import build
+
+
+def _args(rays: np.ndarray) -> tuple:
+    o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+    d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+    return o, d, Float(rays[:, 6]), Float(rays[:, 7])
+
+
+def _wall_scene(rng, n: int):
+    """A soup of ``n`` small triangles in front of two large ones (a wall at z = 2): the
+    wall is every ray's popular occluder, the soup the neighbours'."""
+    pos, idx = soup(rng, n)
+    wall = np.array(
+        [[-9, -9, 2], [9, -9, 2], [9, 9, 2], [-9, -9, 2], [9, 9, 2], [-9, 9, 2]], np.float32
+    )
+    base = len(pos)
+    pos = np.concatenate([pos, wall])
+    idx = np.concatenate([idx, base + np.arange(6, dtype=np.uint32).reshape(2, 3)])
+    return wide.collapse(build(pos, idx), 4)
+
+
+def _cases(rng, n: int) -> list:
+    """Camera-like rays (some short of the soup or the wall), random rays with invalid
+    and inactive lanes, and rays pointing away (none occluded)."""
+    cam = _camera_rays(n)
+    cam[::5, 7] = rng.uniform(0.5, 4.0, len(cam[::5]))
+    rand, active = _persistent_case(rng, n)
+    away = cam.copy()
+    away[:, 5] = -away[:, 5]
+    away[:, 2] = -3.0
+    return [(cam, np.ones(n, bool)), (rand, active), (away, np.ones(n, bool))]
+
+
+@pytest.mark.parametrize("stride", [2, 8])
+@pytest.mark.parametrize("n_rays", [37, 3001])
+def test_shared_occluders_give_the_per_ray_answer(stride, n_rays, monkeypatch):
+    """Forced on (``occluders=K``), every ray's occlusion equals the per-ray loop's, for
+    ray counts that do not fill the last stride, with leaders of leaders (3001 rays at
+    stride 2 have 10 levels)."""
+    rng = np.random.default_rng(stride + n_rays)
+    wb = _wall_scene(rng, 700)
+    for rays, active in _cases(rng, n_rays):
+        _opts(monkeypatch, occluders="0")
+        want = traverse.occluded(wb, *_args(rays), active=Bool(active)).numpy()
+        _opts(monkeypatch, occluders=str(stride))
+        assert traverse.query_loop(wb, _args(rays)[1], True, False) == ("occluders", stride)
+        got = traverse.occluded(wb, *_args(rays), active=Bool(active)).numpy()
+        assert np.array_equal(want, got)
+        assert not got[~active].any()
+
+
+def test_shared_occluders_decide_most_rays(monkeypatch):
+    """The passes trace only the leaders and the rays no shared occluder decides: on
+    camera rays towards the wall, under a tenth of the followers."""
+    rng = np.random.default_rng(3)
+    wb = _wall_scene(rng, 700)
+    rays = _camera_rays(4096)
+    o, d, t0, t1 = _args(rays)
+    traced = []
+
+    def trace(o, d, tmin, tmax, active):
+        traced.append(len(tmax))
+        return traverse._occluded_refs(wb, o, d, tmin, tmax, False, active, False)[0]
+
+    _opts(monkeypatch, occluders="8")
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=False)
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0]
+    assert np.array_equal(ref.numpy() != traverse.NONE, want.numpy() != traverse.NONE)
+    bottom, *rest = traced  # the bottom level (512 / 8 = 64 rays), then the undecided
+    assert bottom == 8 and sum(rest) < 4096 // 10
+
+
+def test_a_found_occluder_is_a_hit_of_the_ray(monkeypatch):
+    """Every reference the passes return is a triangle the ray hits within its
+    [tmin, tmax): checked against brute force on the original triangles."""
+    from oracle_bvh import brute_force
+
+    rng = np.random.default_rng(9)
+    pos, idx = soup(rng, 400)
+    wb = wide.collapse(build(pos, idx), 4)
+    rays = random_rays(rng, 2000, tmax=1.5)
+    o, d, t0, t1 = _args(rays)
+    _opts(monkeypatch, occluders="4")
+    ref = occluders.occluded_refs(
+        wb, o, d, t0, t1, 4, True, lambda *a: traverse._occluded_refs(wb, *a[:4], False,
+        a[4], False)[0], check=False)  # fmt: skip
+    ref = ref.numpy()
+    hit = ref != traverse.NONE
+    tri = np.asarray(wb.ref_tri)[ref[hit]]
+    for r, t in zip(np.flatnonzero(hit)[:200], tri[:200], strict=True):
+        bt, bprim = brute_force(pos, idx[t : t + 1], rays[r : r + 1])
+        assert np.isfinite(bt[0]) and bt[0] < rays[r, 7]
+
+
+def test_rule(monkeypatch):
+    rng = np.random.default_rng(4)
+    wb = _wall_scene(rng, 50)
+    d = [Float(np.ones(4096, np.float32))]
+    assert traverse.OPTS["occluders"] == "auto"
+    assert occluders.use_occluders(wb, d, False) == 0  # small tree, few rays
+    monkeypatch.setattr(occluders, "MIN_NODES", 1)
+    assert occluders.use_occluders(wb, d, False) == 0  # 4096 < MIN_RAYS
+    monkeypatch.setattr(occluders, "MIN_RAYS", 4096)
+    assert occluders.use_occluders(wb, d, False) == occluders.STRIDE_DEFAULT
+    assert occluders.use_occluders(wb, d, True) == 0  # counters
+    _opts(monkeypatch, occluders="4")
+    assert occluders.use_occluders(wb, [Float(np.ones(7, np.float32))], False) == 0
+    assert occluders.use_occluders(wb, [Float(np.ones(8, np.float32))], False) == 4
+    _opts(monkeypatch, occluders="0")
+    assert occluders.use_occluders(wb, d, False) == 0
+
+
+def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
+    """Under "auto" the bottom level is traced with counters and the model decides:
+    deep rays that the wall occludes take the passes; rays that hit nothing (each one
+    root visit) are traced in full instead (``occluded_refs`` returns None)."""
+    rng = np.random.default_rng(5)
+    wb = _wall_scene(rng, 3000)
+    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
+    cam = _camera_rays(4096)
+    away = cam.copy()
+    away[:, 5] = -away[:, 5]
+    away[:, 2] = -3.0
+    out = {}
+    for name, rays in (("wall", cam), ("away", away)):
+        o, d, t0, t1 = _args(rays)
+        ref = occluders.occluded_refs(
+            wb, o, d, t0, t1, 8, True, lambda *a: traverse._occluded_refs(wb, *a[:4],
+            False, a[4], False)[0], check=True)  # fmt: skip
+        out[name] = ref
+    assert out["wall"] is not None and out["away"] is None
