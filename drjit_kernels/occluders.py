@@ -6,8 +6,8 @@ Greenberg's shadow cache (1986), applied across a batch instead of along a seque
 Embree's 16-ray packets share each node fetch among coherent rays; Dr.Jit has no
 packet-uniform load (``packets`` module docstring), so here rays share *results*:
 
-1. every ``stride``-th ray (a *leader*) is traced (through this path again while there
-   are enough of them), and the triangle it stopped at is kept;
+1. every ``stride``-th ray (a *leader*) is decided first (by this path again while there
+   are enough of them: leaders of leaders), and the triangle it stopped at is kept;
 2. every other ray tests the occluders of the two leaders around it (neighbours in the
    batch: neighbouring pixels for camera rays), then the ``POPULAR`` triangles that most
    leaders stopped at (walls, floors: the occluders of rays from all over the scene),
@@ -18,11 +18,12 @@ The result is exactly the full traversal's: a test that hits is a hit of the ray
 same watertight test the traversal uses, on the whole triangle, within the ray's
 ``[tmin, tmax)``), and a ray no test decides is traced in full. What changes is the
 cost: on conference, kitchen and museum-composite's camera, diffuse and random rays,
-35-97% of the non-leaders are decided by the neighbours' occluders and 80-100% by 16
-popular ones (one-off measurement), two to eighteen triangle tests instead of a traversal.
-Where few leaders are occluded (rays that mostly reach ``tmax``), the tests are skipped
-and the rest is traced in full: the leaders' pass and a compaction are the whole
-overhead then.
+18-100% of the followers are decided by the neighbours' occluders and 35-100% by 16
+popular ones (one-off measurement, stride 8), two to eighteen triangle tests instead of
+a traversal. Where that does not pay (rays that are cheap to trace anyway, or that few
+shared occluders stop), a cost model on a small counted sample (``_worth_it``) turns the
+passes down, and the rays are traced as usual; the sample (~3-5 ms here, mostly the
+tracing of its loop in Python) is then the whole overhead.
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ STRIDE_DEFAULT = 8  # every 8th ray a leader under "auto" (README lever table)
 MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
 MIN_RAYS = 1 << 16  # "auto": fewer rays trace in full (the passes' fixed costs)
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
-MIN_OCCLUDED = 0.25  # fewer occluded leaders than this: no tests, the rest traced in full
 
 
 def use_occluders(wb, d, counters: bool) -> int:
@@ -63,26 +63,21 @@ def use_occluders(wb, d, counters: bool) -> int:
     return STRIDE_DEFAULT
 
 
-def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=True):
+def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=None):
     """Any hit of every ray through the leaders' occluders (module docstring): the
     leaf-order reference of a triangle each ray hits (NONE where none is), or None where
-    ``check`` is set and the cost model (``_worth_it``) expects the passes to cost more
-    than they save; the caller then traces every ray itself.
+    ``check`` is given and the cost model (``_worth_it``) expects the passes to cost more
+    than they save; the caller then traces every ray itself. ``check``: returns the
+    batch's ``traverse.packet_coherence`` (the model's cost per traversal step).
 
-    Levels: level 0 is every ray, level ``l + 1`` every ``stride``-th ray of level ``l``
-    (its leaders), down to a level too small for leaders of its own (``use_occluders``),
-    which is traced in full, with counters where ``check`` is set: they are the cost
-    model's sample. Each level above is then decided from the one below it.
-    ``trace(o, d, tmin, tmax, active)`` traces a subset in full and returns its
-    references."""
+    Levels (``_levels``): the bottom one is traced in full, each level above is decided
+    from the one below it (``_level``). ``trace(o, d, tmin, tmax, active)`` traces a
+    subset in full and returns its references."""
     T = tv._wide_types(wb, o)
     sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
-    if check:
-        lref = _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0])
-        if lref is None:
-            return None
-    else:
-        lref = trace(*rays(len(sizes) - 1))
+    if check is not None and not _worth_it(T, wb, rays(0), stride, check() >= tv.COHERENT):
+        return None
+    lref = trace(*rays(len(sizes) - 1))
     for level in range(len(sizes) - 2, -1, -1):
         lref = _level(T, wb, rays(level), lref, stride, trace)
     return lref
@@ -90,10 +85,10 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
 
 def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     """Whether ``occluded_refs`` with ``check`` takes the passes on these rays (what the
-    cost model says; for reports: it traces the sample level once more)."""
+    cost model says, for reports)."""
     T = tv._wide_types(wb, o)
-    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
-    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0]) is not None
+    coherent = tv.packet_coherence(d) >= tv.COHERENT
+    return _worth_it(T, wb, (o, d, tmin, tmax, active), stride, coherent)
 
 
 def _levels(T, wb, rays: tuple, stride: int) -> tuple:
@@ -109,14 +104,6 @@ def _levels(T, wb, rays: tuple, stride: int) -> tuple:
         return tv._gather_rays(idx, *rays) if j else rays
 
     return sizes, level
-
-
-def _sample(T, wb, bottom: tuple, stride: int, n: int):
-    """The bottom level's references, traced with counters, or None where the cost
-    model (``_worth_it``) turns the passes down for the batch of ``n`` rays."""
-    bo, bd, b0, b1, bact = bottom
-    ref, nodes, tris = tv._occluded_refs(wb, bo, bd, b0, b1, True, bact, False)
-    return ref if _worth_it(T, wb, bottom, ref, nodes, tris, stride, n) else None
 
 
 def _level(T, wb, rays: tuple, lref, stride: int, trace: Callable):
@@ -198,34 +185,42 @@ def _popular(T, wb, lref):
 # museum-composite any hit, 5.6-13 ns against 2.8-3.3 for camera rays). A shared-
 # occluder test costs TEST_NS (one 1M-ray kernel of 18 tests: 22 ms). The undecided
 # rays are the hard ones, traced compacted (RESIDUAL: 1.5x a mean ray); the passes'
-# fixed cost (three more traced loops, two compactions, a read-back) is PASS_NS.
+# fixed cost (the counted sample, more traced loops, compactions, read-backs: ~4 ms of
+# it is Python tracing the loops) is PASS_NS.
 UNIT_NS = {True: 3.0, False: 6.0}
 NODE_TESTS = 3.0
 TEST_NS = 1.2
 RESIDUAL = 1.5
 PASS_NS = 8e6
 GAIN = 0.9  # take the passes where they promise at least a 10% saving
-SAMPLE_BLOCKS = 128
+SAMPLE = 2048  # rays the cost model traces with counters
 
 
-def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int) -> bool:
-    """Whether the passes should pay on a batch of ``n`` rays, from its sample ``rays``
-    (the bottom level: every ``stride**L``-th ray) traced in full with counters
-    (``ref``, ``nodes``, ``tris``): the cost of a traversal from the counters, the share
-    the shared occluders decide from the popular ones tested on the sample (the
-    neighbours' occluders, which the sample cannot replay, only add to it)."""
+def _worth_it(T, wb, rays: tuple, stride: int, coherent: bool) -> bool:
+    """Whether the passes should pay on ``rays`` (``coherent`` packets or not), from
+    ``SAMPLE`` of them spread evenly, traced in full with counters: the cost of a
+    traversal from the counters, the share the shared occluders decide from the popular
+    ones (of the sample) tested on the sample. The neighbours' occluders, which a spread
+    sample cannot replay, only add to that share."""
+    n = dr.width(rays[:4])
+    idx = dr.arange(T.UInt32, min(n, SAMPLE)) * max(1, n // SAMPLE)
+    sample = tv._gather_rays(idx, *rays)
+    so, sd, s0, s1, sact = sample
+    ref, nodes, tris = tv._occluded_refs(wb, so, sd, s0, s1, True, sact, False)
     dr.eval(ref, nodes, tris)  # one kernel: outputs read apart would each rerun the loop
-    ray, t1, ok = _rays(T, wb, *rays)
-    tested, got = _test_popular(T, ray, t1, ok, dr.full(T.UInt32, NONE, dr.width(ref)),
-                                *_popular(T, wb, ref))  # fmt: skip
-    coherent = tv.packet_coherence(rays[1]) >= tv.COHERENT
-    got = got != NONE
-    dr.eval(ok, got, tested)
-    ok, got, m, nodes, tris = (np.asarray(x) for x in (ok, got, tested, nodes, tris))
-    if not ok.any():
+    ray, t1, ok = _rays(T, wb, *sample)
+    none = dr.full(T.UInt32, NONE, dr.width(ref))
+    tested, got = _test_popular(T, ray, t1, ok, none, *_popular(T, wb, ref))
+    # One read-back: the sample's flags and counts packed into a word per ray.
+    word = T.UInt32(ok) | (T.UInt32(got != NONE) << 1) | (tested << 2)
+    word |= (dr.minimum(nodes, 0xFF) << 8) | (dr.minimum(tris, 0xFFFF) << 16)
+    w = np.asarray(word)
+    w = w[(w & 1) != 0]
+    if not len(w):
         return False
-    full = UNIT_NS[coherent] * float(NODE_TESTS * nodes[ok].mean() + tris[ok].mean())
-    decided = float(got[ok].mean())
-    tests = 2.0 + float(m[ok].mean())  # the two neighbours' occluders, then the loop
+    steps = NODE_TESTS * ((w >> 8) & 0xFF).mean() + (w >> 16).mean()
+    full = UNIT_NS[coherent] * float(steps)
+    decided = float(((w >> 1) & 1).mean())
+    tests = 2.0 + float(((w >> 2) & 0x3F).mean())  # the two neighbours', then the loop
     cached = full / stride + TEST_NS * tests + (1 - decided) * RESIDUAL * full + PASS_NS / n
     return cached < GAIN * full

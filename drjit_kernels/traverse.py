@@ -546,15 +546,18 @@ def _occluders():
     return occluders
 
 
-def query_loop(bvh, d, any_hit: bool, counters: bool, occluders: bool = True) -> tuple[str, int]:
+def query_loop(
+    bvh, d, any_hit: bool, counters: bool, occluders: bool = True, coherence=None
+) -> tuple[str, int]:
     """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane
     (leader stride for "occluders"): "binary" (a ``layout.Bvh``), "occluders" (any hit,
     ``occluders.use_occluders``, unless ``occluders`` is False), "packets"
     (``packets.use_packets``), "persistent" (``use_persistent``) or "plain". The one place
-    the dispatch order lives; the rules share one read of ``packet_coherence``."""
+    the dispatch order lives; the rules share one read of ``packet_coherence``
+    (``coherence``: a caller's cached read of it, for a second dispatch of one call)."""
     if isinstance(bvh, Bvh):
         return "binary", 1
-    coherence = functools.cache(lambda: packet_coherence(d))
+    coherence = coherence or functools.cache(lambda: packet_coherence(d))
     if any_hit and occluders:
         if stride := _occluders().use_occluders(bvh, d, counters):
             return "occluders", stride
@@ -576,17 +579,18 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
     none is) and the counters (None without ``counters``). ``occluders``: as in
     ``query_loop``; ``check``: run the shared-occluder path's cost model under "auto"
     (``occluders.occluded_refs``)."""
-    loop, k = query_loop(bvh, d, True, counters, occluders)
+    coherence = functools.cache(lambda: packet_coherence(d))
+    loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
     if loop == "occluders":
 
         def trace(o, d, tmin, tmax, active):
             return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False)[0]
 
-        check = OPTS["occluders"] == "auto"
+        check = coherence if OPTS["occluders"] == "auto" else None
         ref = _occluders().occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
         if ref is not None:
             return ref, None, None
-        loop, k = query_loop(bvh, d, True, counters, False)
+        loop, k = query_loop(bvh, d, True, counters, False, coherence)
     nn = nt = None
     if loop == "binary":
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
@@ -1079,14 +1083,19 @@ def packet_coherence(d) -> float:
     read it once or twice per call, and all packets of 1M rays took 2.7 ms, 5% of a
     conference camera-ray query."""
     packets = dr.width(d[0]) // PACKET
+    if packets == 0:
+        return 0.0
     step = max(1, packets // COHERENCE_SAMPLE)
     Float = type(d[0])
     UInt32 = dr.uint32_array_t(Float)
-    j = dr.arange(UInt32, min(packets, COHERENCE_SAMPLE) * PACKET)
-    idx = (j // PACKET) * (step * PACKET) + j % PACKET
-    u = [dr.gather(Float, d[k], idx) for k in range(3)]
-    inv = dr.rsqrt(dr.maximum(u[0] * u[0] + u[1] * u[1] + u[2] * u[2], 1e-30))
-    m = [dr.block_sum(u[k] * inv, PACKET) for k in range(3)]
+    # One lane per packet, its 16 directions summed in registers: one kernel and one
+    # reduction (block sums per axis took ~8 launches, 0.9 ms a read).
+    first = dr.arange(UInt32, min(packets, COHERENCE_SAMPLE)) * (step * PACKET)
+    m = [dr.zeros(Float, dr.width(first)) for _ in range(3)]
+    for j in range(PACKET):
+        u = [dr.gather(Float, d[k], first + j) for k in range(3)]
+        inv = dr.rsqrt(dr.maximum(u[0] * u[0] + u[1] * u[1] + u[2] * u[2], 1e-30))
+        m = [m[k] + u[k] * inv for k in range(3)]
     r = dr.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) / PACKET
     return float(dr.mean(r)[0])
 

@@ -75,7 +75,7 @@ def test_shared_occluders_decide_most_rays(monkeypatch):
         return traverse._occluded_refs(wb, o, d, tmin, tmax, False, active, False)[0]
 
     _opts(monkeypatch, occluders="8")
-    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=False)
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=None)
     want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0]
     assert np.array_equal(ref.numpy() != traverse.NONE, want.numpy() != traverse.NONE)
     bottom, *rest = traced  # the bottom level (512 / 8 = 64 rays), then the undecided
@@ -95,7 +95,7 @@ def test_a_found_occluder_is_a_hit_of_the_ray(monkeypatch):
     _opts(monkeypatch, occluders="4")
     ref = occluders.occluded_refs(
         wb, o, d, t0, t1, 4, True, lambda *a: traverse._occluded_refs(wb, *a[:4], False,
-        a[4], False)[0], check=False)  # fmt: skip
+        a[4], False)[0], check=None)  # fmt: skip
     ref = ref.numpy()
     hit = ref != traverse.NONE
     tri = np.asarray(wb.ref_tri)[ref[hit]]
@@ -138,6 +138,6 @@ def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
         o, d, t0, t1 = _args(rays)
         ref = occluders.occluded_refs(
             wb, o, d, t0, t1, 8, True, lambda *a: traverse._occluded_refs(wb, *a[:4],
-            False, a[4], False)[0], check=True)  # fmt: skip
+            False, a[4], False)[0], check=lambda: 1.0)  # fmt: skip
         out[name] = ref
     assert out["wall"] is not None and out["away"] is None
