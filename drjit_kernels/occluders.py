@@ -7,12 +7,14 @@ Embree's 16-ray packets share each node fetch among coherent rays; Dr.Jit has no
 packet-uniform load (``packets`` module docstring), so here rays share *results*:
 
 1. every ``stride``-th ray (a *leader*) is decided first (by this path again while there
-   are enough of them: leaders of leaders), and the triangle it stopped at is kept;
+   are enough of them: leaders of leaders, down to a bottom level that is traced), and
+   the triangle it stopped at is kept;
 2. every other ray tests the occluders of the two leaders around it (neighbours in the
    batch: neighbouring pixels for camera rays), then the ``POPULAR`` triangles that most
    leaders stopped at (walls, floors: the occluders of rays from all over the scene),
    most popular first, in a loop that a packet leaves once its lanes are decided;
-3. only the rays that no test hits are traced in full, compacted.
+3. only the rays that no test hits, on any level, are traced in full, compacted, in one
+   call: two traced loops per query, whatever the depth.
 
 The result is exactly the full traversal's: a test that hits is a hit of the ray (the
 same watertight test the traversal uses, on the whole triangle, within the ray's
@@ -21,9 +23,9 @@ cost: on conference, kitchen and museum-composite's camera, diffuse and random r
 18-100% of the followers are decided by the neighbours' occluders and 35-100% by 16
 popular ones (one-off measurement, stride 8), two to eighteen triangle tests instead of
 a traversal. Where that does not pay (rays that are cheap to trace anyway, or that few
-shared occluders stop), a cost model on a small counted sample (``_worth_it``) turns the
-passes down, and the rays are traced as usual; the sample (~3-5 ms here, mostly the
-tracing of its loop in Python) is then the whole overhead.
+shared occluders stop), a cost model on the bottom level, traced with counters
+(``_worth_it``), turns the passes down, and the rays are traced as usual; that sample
+(~2-4 ms here, mostly the tracing of its loop in Python) is then the whole overhead.
 """
 
 from __future__ import annotations
@@ -36,20 +38,26 @@ import numpy as np
 from . import traverse as tv
 
 NONE = tv.NONE
-STRIDE_DEFAULT = 8  # every 8th ray a leader under "auto" (README lever table)
+# Leader stride under "auto", for coherent packets or not (README lever table): camera
+# rays lean on their neighbours' occluders (kitchen: 37 ms at 8, 50 at 32), rays from
+# all over on the popular ones, for which sparser leaders suffice.
+STRIDE = {True: 8, False: 32}
 MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
-MIN_RAYS = 1 << 16  # "auto": fewer rays trace in full (the passes' fixed costs)
+MIN_RAYS = 1 << 14  # "auto": fewer rays trace in full (the passes' fixed costs)
+MIN_SAMPLE = 256  # "auto": the bottom level (the cost model's sample) has this many rays
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
 
 
-def use_occluders(wb, d, counters: bool) -> int:
+def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None = None) -> int:
     """Leader stride for an evaluated any-hit query on ``wb`` (0: no shared occluders).
 
     ``traverse.OPTS["occluders"]``: "0" never, "K" every K-th ray a leader wherever
-    there are at least ``2 K`` rays, "auto": ``STRIDE_DEFAULT`` for at least ``MIN_RAYS``
-    rays in trees of at least ``MIN_NODES`` wide nodes. Never with counters (they count
-    one traversal per ray), inside symbolic loops (an integrator's lanes are its rays:
-    there is no batch to share across) or while freezing (the passes read sizes back)."""
+    there are at least ``2 K`` rays, "auto": ``STRIDE`` by the rays' coherence
+    (``traverse.packet_coherence``, read through ``coherence`` where given) for at least
+    ``MIN_RAYS`` rays in trees of at least ``MIN_NODES`` wide nodes. Never with counters
+    (they count one traversal per ray), inside symbolic loops (an integrator's lanes are
+    its rays: there is no batch to share across) or while freezing (the passes read
+    sizes back)."""
     mode = tv.OPTS["occluders"]
     if mode == "0" or counters or dr.flag(dr.JitFlag.SymbolicScope):
         return 0
@@ -60,7 +68,7 @@ def use_occluders(wb, d, counters: bool) -> int:
         return stride if stride > 1 and dr.width(d[0]) >= 2 * stride else 0
     if dr.width(d[0]) < MIN_RAYS or dr.width(wb.node_child) // wb.width < MIN_NODES:
         return 0
-    return STRIDE_DEFAULT
+    return STRIDE[(coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT]
 
 
 def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=None):
@@ -70,34 +78,51 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     than they save; the caller then traces every ray itself. ``check``: returns the
     batch's ``traverse.packet_coherence`` (the model's cost per traversal step).
 
-    Levels (``_levels``): the bottom one is traced in full, each level above is decided
-    from the one below it (``_level``). ``trace(o, d, tmin, tmax, active)`` traces a
-    subset in full and returns its references."""
+    Levels (``_levels``): the bottom one is traced in full (with counters under
+    ``check``: it is the cost model's sample), each level above tests its followers
+    against the level below (``_level``), and the rays no level decided, leaders
+    included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
+    traces a subset in full and returns its references."""
     T = tv._wide_types(wb, o)
     sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
-    if check is not None and not _worth_it(T, wb, rays(0), stride, check() >= tv.COHERENT):
-        return None
-    lref = trace(*rays(len(sizes) - 1))
+    bottom = rays(len(sizes) - 1)
+    if check is None:
+        ref = trace(*bottom)
+    else:
+        ref = _sample(T, wb, bottom, stride, sizes[0], check() >= tv.COHERENT)
+        if ref is None:
+            return None
     for level in range(len(sizes) - 2, -1, -1):
-        lref = _level(T, wb, rays(level), lref, stride, trace)
-    return lref
+        ref = _level(T, wb, rays(level), ref, stride)
+    ok = _rays(T, wb, o, d, tmin, tmax, active)[2]
+    rest = dr.compress(ok & (ref == NONE))
+    if dr.width(rest):
+        dr.scatter(ref, trace(*tv._gather_rays(rest, o, d, tmin, tmax, active)), rest)
+    return ref
 
 
 def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     """Whether ``occluded_refs`` with ``check`` takes the passes on these rays (what the
     cost model says, for reports)."""
     T = tv._wide_types(wb, o)
+    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
     coherent = tv.packet_coherence(d) >= tv.COHERENT
-    return _worth_it(T, wb, (o, d, tmin, tmax, active), stride, coherent)
+    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0], coherent) is not None
 
 
 def _levels(T, wb, rays: tuple, stride: int) -> tuple:
     """(the levels' ray counts, level -> its rays): level 0 is ``rays``, level ``l + 1``
-    every ``stride``-th ray of level ``l``, down to the first level too small to have
-    leaders of its own (``use_occluders``)."""
+    every ``stride``-th ray of level ``l``, while a level has leaders of its own
+    (``use_occluders``) and, under "auto", they would be at least ``MIN_SAMPLE`` rays
+    (the bottom level is the cost model's sample)."""
     sizes = [dr.width(rays[:4])]
-    while use_occluders(wb, [dr.zeros(T.Float, sizes[-1])], False) and sizes[-1] > 1:
-        sizes.append((sizes[-1] + stride - 1) // stride)
+    forced = tv.OPTS["occluders"] != "auto"
+    width_only = lambda: 1.0  # noqa: E731  (the rule's stride is not needed here)
+    while sizes[-1] > 1 and use_occluders(wb, [dr.zeros(T.Float, sizes[-1])], False, width_only):
+        nxt = (sizes[-1] + stride - 1) // stride
+        if not forced and nxt < MIN_SAMPLE:
+            break
+        sizes.append(nxt)
 
     def level(j: int) -> tuple:
         idx = dr.arange(T.UInt32, sizes[j]) * stride**j
@@ -106,10 +131,19 @@ def _levels(T, wb, rays: tuple, stride: int) -> tuple:
     return sizes, level
 
 
-def _level(T, wb, rays: tuple, lref, stride: int, trace: Callable):
+def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool):
+    """The bottom level's references, traced with counters, or None where the cost
+    model (``_worth_it``) turns the passes down for the batch of ``n`` rays."""
+    bo, bd, b0, b1, bact = bottom
+    ref, nodes, tris = tv._occluded_refs(wb, bo, bd, b0, b1, True, bact, False)
+    worth = _worth_it(T, wb, bottom, ref, nodes, tris, stride, n, coherent)
+    return ref if worth else None
+
+
+def _level(T, wb, rays: tuple, lref, stride: int):
     """References of ``rays`` (o, d, tmin, tmax, active) whose every ``stride``-th ray
-    is a leader with reference ``lref``: the followers test their two leaders' occluders
-    and the popular ones, and the rest is traced."""
+    is a leader with reference ``lref`` (NONE where undecided): the followers test their
+    two leaders' occluders and the popular ones; NONE where none hits."""
     n = dr.width(rays[:4])
     idx = dr.arange(T.UInt32, n)
     ray, t1, ok = _rays(T, wb, *rays)
@@ -119,9 +153,6 @@ def _level(T, wb, rays: tuple, lref, stride: int, trace: Callable):
     ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
     _, ref = _test_popular(T, ray, t1, ok, ref, *_popular(T, wb, lref))
     dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
-    rest = dr.compress(ok & ((idx % stride) != 0) & (ref == NONE))
-    if dr.width(rest):
-        dr.scatter(ref, trace(*tv._gather_rays(rest, *rays)), rest)
     return ref
 
 
@@ -143,13 +174,13 @@ def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
     return ref
 
 
-def _test_popular(T, ray, t1, ok, ref, ptri, pref):
-    """(tests made, ``ref``) with the popular triangles (``_popular``) tested, most
-    popular first, where ``ok`` and still NONE. A loop, so a packet stops once all its
-    lanes are decided."""
+def _test_popular(T, ray, t1, ok, ref, ptri, pref, count):
+    """(tests made, ``ref``) with the ``count`` popular triangles (``_popular``) tested,
+    most popular first, where ``ok`` and still NONE. A loop, so a packet stops once all
+    its lanes are decided."""
 
     def cond(m, ref):
-        return ok & (ref == NONE) & (m < POPULAR)
+        return ok & (ref == NONE) & (m < count)
 
     def body(m, ref):
         hit, *_ = tv._wide_triangle(T, ptri, ray, m, t1, cond(m, ref))
@@ -160,13 +191,15 @@ def _test_popular(T, ray, t1, ok, ref, ptri, pref):
 
 
 def _popular(T, wb, lref):
-    """The ``POPULAR`` triangles that most leaders stopped at, as (5 words each in the
-    layout of ``wb.tri``, their references), padded with a degenerate triangle (never
-    hit) and NONE."""
+    """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at, most
+    popular first: (5 words each in the layout of ``wb.tri``, their references, their
+    number as an opaque UInt32: a value, not a literal, so no count compiles a kernel
+    of its own)."""
     r = np.asarray(lref)
     vals, counts = np.unique(r[r != NONE], return_counts=True)
+    order = np.argsort(-counts, kind="stable")[:POPULAR]
+    best = vals[order[counts[order] >= 2]]
     top = np.full(POPULAR, NONE, np.uint32)
-    best = vals[np.argsort(-counts, kind="stable")[:POPULAR]]
     top[: len(best)] = best
     # Read through a gather: a kernel loading a numpy-backed array directly records its
     # alignment and would recompile on every call (docs/platform-findings.md).
@@ -175,7 +208,7 @@ def _popular(T, wb, lref):
     ptri = dr.gather(T.UInt64, T.UInt64(wb.tri), 5 * pref + j % 5, pref != NONE)
     pref = dr.gather(T.UInt32, pref, dr.arange(T.UInt32, POPULAR) * 5)
     dr.eval(ptri, pref)
-    return ptri, pref
+    return ptri, pref, dr.opaque(T.UInt32, len(best))
 
 
 # The cost model of ``_worth_it``, in ns per ray (measured here: 2-core LLVM, 16 lanes).
@@ -185,42 +218,40 @@ def _popular(T, wb, lref):
 # museum-composite any hit, 5.6-13 ns against 2.8-3.3 for camera rays). A shared-
 # occluder test costs TEST_NS (one 1M-ray kernel of 18 tests: 22 ms). The undecided
 # rays are the hard ones, traced compacted (RESIDUAL: 1.5x a mean ray); the passes'
-# fixed cost (the counted sample, more traced loops, compactions, read-backs: ~4 ms of
-# it is Python tracing the loops) is PASS_NS.
+# fixed cost (the levels' kernels, a compaction, read-backs, and Python tracing the
+# loops) is PASS_NS.
 UNIT_NS = {True: 3.0, False: 6.0}
 NODE_TESTS = 3.0
 TEST_NS = 1.2
 RESIDUAL = 1.5
 PASS_NS = 8e6
 GAIN = 0.9  # take the passes where they promise at least a 10% saving
-SAMPLE = 2048  # rays the cost model traces with counters
 
 
-def _worth_it(T, wb, rays: tuple, stride: int, coherent: bool) -> bool:
-    """Whether the passes should pay on ``rays`` (``coherent`` packets or not), from
-    ``SAMPLE`` of them spread evenly, traced in full with counters: the cost of a
-    traversal from the counters, the share the shared occluders decide from the popular
-    ones (of the sample) tested on the sample. The neighbours' occluders, which a spread
-    sample cannot replay, only add to that share."""
-    n = dr.width(rays[:4])
-    idx = dr.arange(T.UInt32, min(n, SAMPLE)) * max(1, n // SAMPLE)
-    sample = tv._gather_rays(idx, *rays)
-    so, sd, s0, s1, sact = sample
-    ref, nodes, tris = tv._occluded_refs(wb, so, sd, s0, s1, True, sact, False)
-    dr.eval(ref, nodes, tris)  # one kernel: outputs read apart would each rerun the loop
-    ray, t1, ok = _rays(T, wb, *sample)
-    none = dr.full(T.UInt32, NONE, dr.width(ref))
-    tested, got = _test_popular(T, ray, t1, ok, none, *_popular(T, wb, ref))
-    # One read-back: the sample's flags and counts packed into a word per ray.
-    word = T.UInt32(ok) | (T.UInt32(got != NONE) << 1) | (tested << 2)
-    word |= (dr.minimum(nodes, 0xFF) << 8) | (dr.minimum(tris, 0xFFFF) << 16)
+def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coherent) -> bool:
+    """Whether the passes should pay on a batch of ``n`` rays (``coherent`` packets or
+    not), from its sample ``rays`` (the bottom level, every ``stride**L``-th ray) traced
+    in full with counters (``ref``, ``nodes``, ``tris``): the cost of a traversal from
+    the counters, the share the shared occluders decide from the sample's popular ones
+    tested on the sample. The neighbours' occluders, which a sample of far-apart rays
+    cannot replay, only add to that share."""
+    ray, t1, ok = _rays(T, wb, *rays)
+    # Read back as one packed word per ray (outputs of one loop read apart would each
+    # rerun it): the traceable lanes' counts first.
+    word = T.UInt32(ok) | (dr.minimum(nodes, 0x7F) << 1) | (dr.minimum(tris, 0xFF) << 8)
+    dr.eval(ref, word)
     w = np.asarray(word)
     w = w[(w & 1) != 0]
     if not len(w):
         return False
-    steps = NODE_TESTS * ((w >> 8) & 0xFF).mean() + (w >> 16).mean()
-    full = UNIT_NS[coherent] * float(steps)
-    decided = float(((w >> 1) & 1).mean())
-    tests = 2.0 + float(((w >> 2) & 0x3F).mean())  # the two neighbours', then the loop
-    cached = full / stride + TEST_NS * tests + (1 - decided) * RESIDUAL * full + PASS_NS / n
+    full = UNIT_NS[coherent] * float(NODE_TESTS * ((w >> 1) & 0x7F).mean() + (w >> 8).mean())
+    fixed = full / stride + PASS_NS / n
+    if fixed + 2 * TEST_NS >= GAIN * full:  # not even if the first test decided every ray
+        return False
+    none = dr.full(T.UInt32, NONE, dr.width(ref))
+    tested, got = _test_popular(T, ray, t1, ok, none, *_popular(T, wb, ref))
+    w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
+    decided = float((w & 1).mean())
+    tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
+    cached = fixed + TEST_NS * tests + (1 - decided) * RESIDUAL * full
     return cached < GAIN * full

@@ -559,7 +559,7 @@ def query_loop(
         return "binary", 1
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
     if any_hit and occluders:
-        if stride := _occluders().use_occluders(bvh, d, counters):
+        if stride := _occluders().use_occluders(bvh, d, counters, coherence):
             return "occluders", stride
     if k := _packets().use_packets(bvh, d, any_hit, counters, coherence):
         return "packets", k

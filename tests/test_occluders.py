@@ -112,8 +112,10 @@ def test_rule(monkeypatch):
     assert occluders.use_occluders(wb, d, False) == 0  # small tree, few rays
     monkeypatch.setattr(occluders, "MIN_NODES", 1)
     assert occluders.use_occluders(wb, d, False) == 0  # 4096 < MIN_RAYS
+    assert occluders.STRIDE[True] < occluders.STRIDE[False]
     monkeypatch.setattr(occluders, "MIN_RAYS", 4096)
-    assert occluders.use_occluders(wb, d, False) == occluders.STRIDE_DEFAULT
+    for c in (0.1, 0.99):  # incoherent, coherent
+        assert occluders.use_occluders(wb, d, False, lambda c=c: c) == occluders.STRIDE[c > 0.9]
     assert occluders.use_occluders(wb, d, True) == 0  # counters
     _opts(monkeypatch, occluders="4")
     assert occluders.use_occluders(wb, [Float(np.ones(7, np.float32))], False) == 0
@@ -124,20 +126,28 @@ def test_rule(monkeypatch):
 
 def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
     """Under "auto" the bottom level is traced with counters and the model decides:
-    deep rays that the wall occludes take the passes; rays that hit nothing (each one
-    root visit) are traced in full instead (``occluded_refs`` returns None)."""
+    deep rays that the wall occludes take the passes; rays that hit nothing (one root
+    visit each: turned down on their counts alone) and random rays in a soup without a
+    wall (each stopped by a triangle of its own: turned down on the replay) are traced
+    in full instead (``occluded_refs`` returns None)."""
     rng = np.random.default_rng(5)
-    wb = _wall_scene(rng, 3000)
+    wall = _wall_scene(rng, 3000)
+    pos, idx = soup(rng, 3000)
+    bare = wide.collapse(build(pos, idx), 4)
     monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
     cam = _camera_rays(4096)
     away = cam.copy()
     away[:, 5] = -away[:, 5]
     away[:, 2] = -3.0
+    rand = random_rays(rng, 4096)
+    rand[:, :3] = rng.uniform(-0.5, 0.5, (4096, 3))  # inside the soup
     out = {}
-    for name, rays in (("wall", cam), ("away", away)):
+    for name, wb, rays, coherence in (
+        ("wall", wall, cam, 1.0), ("away", wall, away, 1.0), ("soup", bare, rand, 0.0)
+    ):  # fmt: skip
         o, d, t0, t1 = _args(rays)
-        ref = occluders.occluded_refs(
-            wb, o, d, t0, t1, 8, True, lambda *a: traverse._occluded_refs(wb, *a[:4],
-            False, a[4], False)[0], check=lambda: 1.0)  # fmt: skip
-        out[name] = ref
-    assert out["wall"] is not None and out["away"] is None
+        trace = lambda *a, wb=wb: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
+        out[name] = occluders.occluded_refs(
+            wb, o, d, t0, t1, 8, True, trace, check=lambda c=coherence: c
+        )
+    assert out["wall"] is not None and out["away"] is None and out["soup"] is None

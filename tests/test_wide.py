@@ -431,6 +431,7 @@ def test_query_loop_reads_the_coherence_once(monkeypatch):
 
     monkeypatch.setattr(occluders, "MIN_NODES", 1)
     monkeypatch.setattr(occluders, "MIN_RAYS", 4096)
-    assert traverse.query_loop(wb, d_cam, True, False) == ("occluders", occluders.STRIDE_DEFAULT)
+    assert traverse.query_loop(wb, d_cam, True, False) == ("occluders", occluders.STRIDE[True])
+    assert traverse.query_loop(wb, d_rand, True, False) == ("occluders", occluders.STRIDE[False])
     assert traverse.query_loop(wb, d_rand, True, False, occluders=False) == ("persistent", 1)
     assert traverse.query_loop(wb, d_cam, False, False)[0] == "packets"  # closest hit
