@@ -46,6 +46,7 @@ MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
 MIN_RAYS = 1 << 14  # "auto": fewer rays trace in full (the passes' fixed costs)
 MIN_SAMPLE = 256  # "auto": the bottom level (the cost model's sample) has this many rays
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
+POPULAR_SAMPLE = 1 << 14  # leaders whose occluders are counted for the popular set
 
 
 def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None = None) -> int:
@@ -196,6 +197,7 @@ def _popular(T, wb, lref):
     number as an opaque UInt32: a value, not a literal, so no count compiles a kernel
     of its own)."""
     r = np.asarray(lref)
+    r = r[:: max(1, len(r) // POPULAR_SAMPLE)]  # np.unique of 125K refs: 2.2 ms
     vals, counts = np.unique(r[r != NONE], return_counts=True)
     order = np.argsort(-counts, kind="stable")[:POPULAR]
     best = vals[order[counts[order] >= 2]]
