@@ -85,8 +85,8 @@ STACK_SIZE = 128
 # tests); persistent_step: the persistent loop's trip, "combined" (``_combined_step``)
 # or "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes
 # whose ray is done take the next one every this many trips (a power of two);
-# occluders: any hit through the neighbouring rays' occluders, "0" / "K" (every K-th
-# ray a leader) / "auto" (``occluders.use_occluders``).
+# occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
+# (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -574,11 +574,11 @@ def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     return (hit, nn, nt) if counters else hit
 
 
-def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True, check=True):
+def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True):
     """(ref, nodes, tris) of an any-hit query: the reference of a triangle hit (NONE where
     none is) and the counters (None without ``counters``). ``occluders``: as in
-    ``query_loop``; ``check``: run the shared-occluder path's cost model under "auto"
-    (``occluders.occluded_refs``)."""
+    ``query_loop``; under "auto" the shared-occluder path runs its cost model first and
+    may decline (``occluders.occluded_refs``), and the query takes its usual loop."""
     coherence = functools.cache(lambda: packet_coherence(d))
     loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
     if loop == "occluders":
