@@ -16,9 +16,10 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
 3. only the rays that no test hits, on any level, are traced in full, compacted, in one
    call: two traced loops per query, whatever the depth.
 
-The result is exactly the full traversal's: a test that hits is a hit of the ray (the
-same watertight test the traversal uses, on the whole triangle, within the ray's
-``[tmin, tmax)``), and a ray no test decides is traced in full. What changes is the
+The answer (occluded or not) is exactly the full traversal's: a test that hits is a hit
+of the ray (the same watertight test the traversal uses, on the whole triangle, within
+the ray's ``[tmin, tmax)``, which the traversal's conservative boxes would have reached
+too), and a ray no test decides is traced in full. Which triangle is returned may differ. What changes is the
 cost: on conference, kitchen and museum-composite's camera, diffuse and random rays,
 18-100% of the followers are decided by the neighbours' occluders and 35-100% by 16
 popular ones (one-off measurement, stride 8), two to eighteen triangle tests instead of
