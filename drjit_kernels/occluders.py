@@ -19,14 +19,17 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
 The answer (occluded or not) is exactly the full traversal's: a test that hits is a hit
 of the ray (the same watertight test the traversal uses, on the whole triangle, within
 the ray's ``[tmin, tmax)``, which the traversal's conservative boxes would have reached
-too), and a ray no test decides is traced in full. Which triangle is returned may differ. What changes is the
-cost: on conference, kitchen and museum-composite's camera, diffuse and random rays,
-18-100% of the followers are decided by the neighbours' occluders and 35-100% by 16
-popular ones (one-off measurement, stride 8), two to eighteen triangle tests instead of
-a traversal. Where that does not pay (rays that are cheap to trace anyway, or that few
-shared occluders stop), a cost model on the bottom level, traced with counters
-(``_worth_it``), turns the passes down, and the rays are traced as usual; that sample
-(~2-4 ms here, mostly the tracing of its loop in Python) is then the whole overhead.
+too), and a ray no test decides is traced in full. Which triangle is returned may
+differ. What changes is the cost: on conference, kitchen and museum-composite's camera,
+diffuse and random rays, 18-100% of the followers are decided by the neighbours'
+occluders and 35-100% by 16 popular ones (one-off measurement, stride 8), two to
+eighteen triangle tests instead of a traversal. Where that does not pay (rays that are
+cheap to trace anyway, or that few shared occluders stop), a cost model on the bottom
+level, traced with counters (``_worth_it``), turns the passes down, and the rays are
+traced as usual; that sample (~2-4 ms here, mostly the tracing of its loop in Python) is
+then the whole overhead. (One loop over the neighbours' and the popular occluders, with
+a select for the candidate, measured 5-15% slower than the two unrolled neighbour tests
+and a loop over the popular ones.)
 """
 
 from __future__ import annotations
