@@ -197,14 +197,20 @@ def _test_popular(T, ray, t1, ok, ref, ptri, pref, count):
 
 def _popular(T, wb, lref):
     """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at, most
-    popular first: (5 words each in the layout of ``wb.tri``, their references, their
+    popular first: (5 words each in the layout of ``wb.tri``, a reference of each, their
     number as an opaque UInt32: a value, not a literal, so no count compiles a kernel
     of its own)."""
-    r = np.asarray(lref)
-    r = r[:: max(1, len(r) // POPULAR_SAMPLE)]  # np.unique of 125K refs: 2.2 ms
-    vals, counts = np.unique(r[r != NONE], return_counts=True)
+    # Counted by original triangle: the pieces of a pre-split triangle are references of
+    # their own, each a small share of the triangle's rays (and one test covers them all).
+    step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # np.unique of 125K refs: 2.2 ms
+    r = dr.gather(T.UInt32, lref, dr.arange(T.UInt32, (dr.width(lref) + step - 1) // step) * step)
+    tri = dr.gather(T.UInt32, T.UInt32(wb.ref_tri), r, r != NONE)
+    dr.eval(r, tri)
+    r, tri = np.asarray(r), np.asarray(tri)
+    hit = r != NONE
+    _, first, counts = np.unique(tri[hit], return_index=True, return_counts=True)
     order = np.argsort(-counts, kind="stable")[:POPULAR]
-    best = vals[order[counts[order] >= 2]]
+    best = r[hit][first[order[counts[order] >= 2]]]
     top = np.full(POPULAR, NONE, np.uint32)
     top[: len(best)] = best
     # Read through a gather: a kernel loading a numpy-backed array directly records its

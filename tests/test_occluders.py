@@ -18,9 +18,10 @@ def _args(rays: np.ndarray) -> tuple:
     return o, d, Float(rays[:, 6]), Float(rays[:, 7])
 
 
-def _wall_scene(rng, n: int):
-    """A soup of ``n`` small triangles in front of two large ones (a wall at z = 2): the
-    wall is every ray's popular occluder, the soup the neighbours'."""
+def _wall_triangles(rng, n: int):
+    """A soup of ``n`` small triangles in front of two large ones (a wall at z = 2,
+    triangles ``n`` and ``n + 1``): the wall is every ray's popular occluder, the soup
+    the neighbours'."""
     pos, idx = soup(rng, n)
     wall = np.array(
         [[-9, -9, 2], [9, -9, 2], [9, 9, 2], [-9, -9, 2], [9, 9, 2], [-9, 9, 2]], np.float32
@@ -28,7 +29,13 @@ def _wall_scene(rng, n: int):
     base = len(pos)
     pos = np.concatenate([pos, wall])
     idx = np.concatenate([idx, base + np.arange(6, dtype=np.uint32).reshape(2, 3)])
-    return wide.collapse(build(pos, idx), 4)
+    return pos, idx
+
+
+def _wall_scene(rng, n: int, split: str = "off"):
+    from trbvh.drjit_kernels.build import BuildConfig
+
+    return wide.collapse(build(*_wall_triangles(rng, n), BuildConfig(split=split)), 4)
 
 
 def _cases(rng, n: int) -> list:
@@ -43,14 +50,15 @@ def _cases(rng, n: int) -> list:
     return [(cam, np.ones(n, bool)), (rand, active), (away, np.ones(n, bool))]
 
 
-@pytest.mark.parametrize("stride", [2, 8])
+@pytest.mark.parametrize("stride,split", [(2, "off"), (8, "off"), (8, "on")])
 @pytest.mark.parametrize("n_rays", [37, 3001])
-def test_shared_occluders_give_the_per_ray_answer(stride, n_rays, monkeypatch):
+def test_shared_occluders_give_the_per_ray_answer(stride, split, n_rays, monkeypatch):
     """Forced on (``occluders=K``), every ray's occlusion equals the per-ray loop's, for
     ray counts that do not fill the last stride, with leaders of leaders (3001 rays at
-    stride 2 have 10 levels)."""
+    stride 2 have 10 levels), and on a pre-split tree (a triangle's pieces are
+    references of their own)."""
     rng = np.random.default_rng(stride + n_rays)
-    wb = _wall_scene(rng, 700)
+    wb = _wall_scene(rng, 700, split)
     for rays, active in _cases(rng, n_rays):
         _opts(monkeypatch, occluders="0")
         want = traverse.occluded(wb, *_args(rays), active=Bool(active)).numpy()
@@ -102,6 +110,21 @@ def test_a_found_occluder_is_a_hit_of_the_ray(monkeypatch):
     for r, t in zip(np.flatnonzero(hit)[:200], tri[:200], strict=True):
         bt, bprim = brute_force(pos, idx[t : t + 1], rays[r : r + 1])
         assert np.isfinite(bt[0]) and bt[0] < rays[r, 7]
+
+
+def test_popular_counts_a_split_triangle_once():
+    """On a pre-split tree the wall is many references; the popular set counts its rays
+    by original triangle, so both wall triangles are in it, once each."""
+    rng = np.random.default_rng(11)
+    wb = _wall_scene(rng, 300, "on")
+    ref_tri = np.asarray(wb.ref_tri)
+    assert (ref_tri >= 300).sum() > 2  # the wall was split into pieces
+    o, d, t0, t1 = _args(_camera_rays(4096))
+    refs = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0]
+    T = traverse._wide_types(wb, o)
+    _, pref, count = occluders._popular(T, wb, refs)
+    tris = ref_tri[np.asarray(pref)[: int(count[0])]]
+    assert len(set(tris)) == len(tris) and {300, 301} <= set(tris)
 
 
 def test_rule(monkeypatch):
