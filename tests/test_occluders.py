@@ -39,15 +39,20 @@ def _wall_scene(rng, n: int, split: str = "off"):
 
 
 def _cases(rng, n: int) -> list:
-    """Camera-like rays (some short of the soup or the wall), random rays with invalid
-    and inactive lanes, and rays pointing away (none occluded)."""
+    """Camera-like rays (some short of the soup or the wall), the same rays starting past
+    most of the soup (``tmin``), random rays with invalid and inactive lanes, and rays
+    pointing away (none occluded)."""
     cam = _camera_rays(n)
     cam[::5, 7] = rng.uniform(0.5, 4.0, len(cam[::5]))
+    late = cam.copy()
+    late[:, 6] = 3.5
+    late[:, 7] = np.where(late[:, 7] > 3.5, late[:, 7], np.inf)
     rand, active = _persistent_case(rng, n)
     away = cam.copy()
     away[:, 5] = -away[:, 5]
     away[:, 2] = -3.0
-    return [(cam, np.ones(n, bool)), (rand, active), (away, np.ones(n, bool))]
+    every = np.ones(n, bool)
+    return [(cam, every), (late, every), (rand, active), (away, every)]
 
 
 @pytest.mark.parametrize("stride,split", [(2, "off"), (8, "off"), (8, "on")])
