@@ -70,10 +70,16 @@ def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None =
         return 0
     if mode != "auto":
         stride = int(mode)
-        return stride if stride > 1 and dr.width(d[0]) >= 2 * stride else 0
-    if dr.width(d[0]) < MIN_RAYS or dr.width(wb.node_child) // wb.width < MIN_NODES:
+        return stride if stride > 1 and _has_leaders(dr.width(d[0]), stride) else 0
+    if not _has_leaders(dr.width(d[0]), 0) or dr.width(wb.node_child) // wb.width < MIN_NODES:
         return 0
     return STRIDE[(coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT]
+
+
+def _has_leaders(n: int, stride: int) -> bool:
+    """Whether ``n`` rays are enough for leaders of their own: ``MIN_RAYS`` under "auto",
+    two strides under a forced stride."""
+    return n >= (MIN_RAYS if tv.OPTS["occluders"] == "auto" else 2 * stride)
 
 
 def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=None):
@@ -92,14 +98,16 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
     bottom = rays(len(sizes) - 1)
     if check is None:
-        ref = trace(*bottom)
+        ref, popular = trace(*bottom), None
     else:
-        ref = _sample(T, wb, bottom, stride, sizes[0], check() >= tv.COHERENT)
+        ref, popular = _sample(T, wb, bottom, stride, sizes[0], check() >= tv.COHERENT)
         if ref is None:
             return None
+    if len(sizes) == 1:  # the bottom level is every ray: all traced already
+        return ref
     for level in range(len(sizes) - 2, -1, -1):
-        ref = _level(T, wb, rays(level), ref, stride)
-    ok = _rays(T, wb, o, d, tmin, tmax, active)[2]
+        ref, ok = _level(T, wb, rays(level), ref, stride, popular)
+        popular = None  # the sample's set serves the level above it only
     rest = dr.compress(ok & (ref == NONE))
     if dr.width(rest):
         dr.scatter(ref, trace(*tv._gather_rays(rest, o, d, tmin, tmax, active)), rest)
@@ -112,18 +120,17 @@ def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     T = tv._wide_types(wb, o)
     sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
     coherent = tv.packet_coherence(d) >= tv.COHERENT
-    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0], coherent) is not None
+    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0], coherent)[0] is not None
 
 
 def _levels(T, wb, rays: tuple, stride: int) -> tuple:
     """(the levels' ray counts, level -> its rays): level 0 is ``rays``, level ``l + 1``
     every ``stride``-th ray of level ``l``, while a level has leaders of its own
-    (``use_occluders``) and, under "auto", they would be at least ``MIN_SAMPLE`` rays
+    (``_has_leaders``) and, under "auto", they would be at least ``MIN_SAMPLE`` rays
     (the bottom level is the cost model's sample)."""
     sizes = [dr.width(rays[:4])]
     forced = tv.OPTS["occluders"] != "auto"
-    width_only = lambda: 1.0  # noqa: E731  (the rule's stride is not needed here)
-    while sizes[-1] > 1 and use_occluders(wb, [dr.zeros(T.Float, sizes[-1])], False, width_only):
+    while _has_leaders(sizes[-1], stride):
         nxt = (sizes[-1] + stride - 1) // stride
         if not forced and nxt < MIN_SAMPLE:
             break
@@ -136,19 +143,21 @@ def _levels(T, wb, rays: tuple, stride: int) -> tuple:
     return sizes, level
 
 
-def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool):
-    """The bottom level's references, traced with counters, or None where the cost
-    model (``_worth_it``) turns the passes down for the batch of ``n`` rays."""
+def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool) -> tuple:
+    """(the bottom level's references, traced with counters, and their ``_popular``
+    set), or (None, None) where the cost model (``_worth_it``) turns the passes down for
+    the batch of ``n`` rays."""
     bo, bd, b0, b1, bact = bottom
     ref, nodes, tris = tv._occluded_refs(wb, bo, bd, b0, b1, True, bact, False)
-    worth = _worth_it(T, wb, bottom, ref, nodes, tris, stride, n, coherent)
-    return ref if worth else None
+    popular = _worth_it(T, wb, bottom, ref, nodes, tris, stride, n, coherent)
+    return (ref, popular) if popular is not None else (None, None)
 
 
-def _level(T, wb, rays: tuple, lref, stride: int):
-    """References of ``rays`` (o, d, tmin, tmax, active) whose every ``stride``-th ray
-    is a leader with reference ``lref`` (NONE where undecided): the followers test their
-    two leaders' occluders and the popular ones; NONE where none hits."""
+def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None) -> tuple:
+    """(references, traceable lanes) of ``rays`` (o, d, tmin, tmax, active) whose every
+    ``stride``-th ray is a leader with reference ``lref`` (NONE where undecided): the
+    followers test their two leaders' occluders and the popular ones (``popular``, or
+    ``_popular`` of ``lref``); NONE where none hits."""
     n = dr.width(rays[:4])
     idx = dr.arange(T.UInt32, n)
     ray, t1, ok = _rays(T, wb, *rays)
@@ -156,9 +165,9 @@ def _level(T, wb, rays: tuple, lref, stride: int):
     last = dr.width(lref) - 1
     nbrs = [dr.gather(T.UInt32, lref, j) for j in (own, dr.minimum(own + 1, last))]
     ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
-    _, ref = _test_popular(T, ray, t1, ok, ref, *_popular(T, wb, lref))
+    _, ref = _test_popular(T, ray, t1, ok, ref, *(popular or _popular(T, wb, lref)))
     dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
-    return ref
+    return ref, ok
 
 
 def _rays(T, wb, o, d, tmin, tmax, active) -> tuple:
@@ -240,13 +249,13 @@ PASS_NS = 8e6
 GAIN = 0.9  # take the passes where they promise at least a 10% saving
 
 
-def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coherent) -> bool:
-    """Whether the passes should pay on a batch of ``n`` rays (``coherent`` packets or
-    not), from its sample ``rays`` (the bottom level, every ``stride**L``-th ray) traced
-    in full with counters (``ref``, ``nodes``, ``tris``): the cost of a traversal from
-    the counters, the share the shared occluders decide from the sample's popular ones
-    tested on the sample. The neighbours' occluders, which a sample of far-apart rays
-    cannot replay, only add to that share."""
+def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coherent):
+    """The sample's ``_popular`` set where the passes should pay on a batch of ``n`` rays
+    (``coherent`` packets or not), else None; from its sample ``rays`` (the bottom level,
+    every ``stride**L``-th ray) traced in full with counters (``ref``, ``nodes``,
+    ``tris``): the cost of a traversal from the counters, the share the shared occluders
+    decide from the sample's popular ones tested on the sample. The neighbours'
+    occluders, which a sample of far-apart rays cannot replay, only add to that share."""
     ray, t1, ok = _rays(T, wb, *rays)
     # Read back as one packed word per ray (outputs of one loop read apart would each
     # rerun it): the traceable lanes' counts first.
@@ -255,15 +264,16 @@ def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coheren
     w = np.asarray(word)
     w = w[(w & 1) != 0]
     if not len(w):
-        return False
+        return None
     full = UNIT_NS[coherent] * float(NODE_TESTS * ((w >> 1) & 0x7F).mean() + (w >> 8).mean())
     fixed = full / stride + PASS_NS / n
     if fixed + 2 * TEST_NS >= GAIN * full:  # not even if the first test decided every ray
-        return False
+        return None
     none = dr.full(T.UInt32, NONE, dr.width(ref))
-    tested, got = _test_popular(T, ray, t1, ok, none, *_popular(T, wb, ref))
+    popular = _popular(T, wb, ref)
+    tested, got = _test_popular(T, ray, t1, ok, none, *popular)
     w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
     decided = float((w & 1).mean())
     tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
     cached = fixed + TEST_NS * tests + (1 - decided) * RESIDUAL * full
-    return cached < GAIN * full
+    return popular if cached < GAIN * full else None
