@@ -102,6 +102,7 @@ OPTS = {
     "persistent_step": "combined",
     "swap_every": "4",
     "occluders": "auto",
+    "freeze": "1",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -494,15 +495,9 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
             bvh, o, d, tmin, tmax, False, counters, active
         )
         nb = nn * 2 if counters else None
-    elif loop == "packets":
-        T, (t, ref, u, v) = _packets().trace_packets(bvh, o, d, tmin, tmax, False, k, active)
-        nn = nb = nt = ni = None
-    elif loop == "persistent":
-        T, (t, ref, u, v) = _traverse_persistent(bvh, o, d, tmin, tmax, False, active)
-        nn = nb = nt = ni = None
     else:
-        T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
-            bvh, o, d, tmin, tmax, False, counters, active
+        T, (t, ref, u, v, nn, nb, nt, ni) = _wide_query(
+            loop, bvh, o, d, tmin, tmax, False, counters, k, active
         )
     valid = ref != NONE
     prim = dr.gather(T.UInt32, T.UInt32(bvh.ref_tri), ref, valid)
@@ -591,20 +586,104 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
         if ref is not None:
             return ref, None, None
         loop, k = query_loop(bvh, d, True, counters, False, coherence)
-    nn = nt = None
     if loop == "binary":
         _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
             bvh, o, d, tmin, tmax, True, counters, active
         )
-    elif loop == "packets":
-        _, (_, ref, _, _) = _packets().trace_packets(bvh, o, d, tmin, tmax, True, k, active)
-    elif loop == "persistent":
-        _, (_, ref, _, _) = _traverse_persistent(bvh, o, d, tmin, tmax, True, active)
     else:
-        _, (_, _, _, _, _, _, ref, _, _, nn, _, nt, _) = _traverse_wide(
-            bvh, o, d, tmin, tmax, True, counters, active
+        _, (_, ref, _, _, nn, _, nt, _) = _wide_query(
+            loop, bvh, o, d, tmin, tmax, True, counters, k, active
         )
     return ref, nn, nt
+
+
+def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active):
+    """(types, (t, ref, u, v, nodes, boxes, tris, iters)) of ``loop`` ("packets",
+    "persistent" or "plain", ``query_loop``) on wide ``wb``; None for what the loop does
+    not give (counters without ``counters``, or from packets and persistent lanes).
+
+    Evaluated calls of the plain and persistent loops replay a recording of the loop
+    (``dr.freeze``) instead of tracing it in Python again, which took 1.5-3 ms per call
+    whatever the ray count (a 64-ray query on conference: 2.4-3.1 ms, Embree's 0.02 ms;
+    docs/platform-findings.md). The recording is keyed on everything the traced code
+    reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
+    ray count (the persistent lanes' queue length is a literal) and the thread count
+    (their lane count)."""
+    T = _wide_types(wb, o)
+    # Packets compact their stray rays (a count read back): a recording would keep its own.
+    if loop == "packets" or not _replays(o, d, tmin, tmax):
+        return T, _wide_outputs(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+    key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
+           dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
+           tuple(wb.bounds_lo), tuple(wb.bounds_hi))  # fmt: skip
+    arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
+    outs = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
+    return T, tuple(outs.get(name) for name in _OUTPUTS)
+
+
+def _replays(o, d, tmin, tmax) -> bool:
+    """Whether a query replays a recorded loop (``_wide_query``): evaluated calls only
+    (not inside symbolic loops, nor inside another frozen function), without gradients,
+    unless ``OPTS["freeze"]`` is "0"."""
+    if OPTS["freeze"] == "0" or dr.flag(dr.JitFlag.SymbolicScope):
+        return False
+    return not (dr.flag(dr.JitFlag.FreezingScope) or dr.grad_enabled(o, d, tmin, tmax))
+
+
+@functools.cache
+def _frozen_wide():
+    from .backend import frozen
+
+    return frozen(_wide_replayed)
+
+
+def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> tuple:
+    """The body ``_wide_query`` records: the loop's outputs by name (``_OUTPUTS``), those
+    it gives only."""
+    loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi = key
+    box, child, tri, ref_tri, node_q, child64 = arrays
+    wb = _WideView(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
+    outs = _wide_outputs(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+    return {name: x for name, x in zip(_OUTPUTS, outs, strict=True) if x is not None}
+
+
+_OUTPUTS = ("t", "ref", "u", "v", "nodes", "boxes", "tris", "iters")
+
+
+@dataclass
+class _WideView:
+    """What the loops read of a ``wide.WideBvh`` (rebuilt inside the recording from its
+    key and arrays: the tree itself holds a report dict that is no recording's key)."""
+
+    width: int
+    node_box: Any
+    node_child: Any
+    tri: Any
+    ref_tri: Any
+    num_triangles: int
+    stack_bound: int
+    node_q: Any
+    child64: Any
+    bounds_lo: tuple
+    bounds_hi: tuple
+
+
+def _wide_outputs(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
+                  active) -> tuple:  # fmt: skip
+    """(t, ref, u, v, nodes, boxes, tris, iters) of ``loop`` traced here (``_wide_query``)."""
+    if loop == "packets":
+        _, (t, ref, u, v) = _packets().trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
+        nn = nb = nt = ni = None
+    elif loop == "persistent":
+        _, (t, ref, u, v) = _traverse_persistent(wb, o, d, tmin, tmax, any_hit, active)
+        nn = nb = nt = ni = None
+    else:
+        _, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
+            wb, o, d, tmin, tmax, any_hit, counters, active
+        )
+    if any_hit:  # the hit's distance and barycentrics are no answer of an any-hit query
+        t = u = v = nb = ni = None
+    return t, ref, u, v, nn, nb, nt, ni
 
 
 # -- wide BVH (``wide.WideBvh``) ------------------------------------------------------
@@ -1085,6 +1164,20 @@ def packet_coherence(d) -> float:
     packets = dr.width(d[0]) // PACKET
     if packets == 0:
         return 0.0
+    if _replays(d, d, d[0], d[0]):  # its 16 x 3 gathers took 0.4 ms per call to trace
+        return float(_frozen_coherence()(packets, d)[0])
+    return float(_coherence(packets, d)[0])
+
+
+@functools.cache
+def _frozen_coherence():
+    from .backend import frozen
+
+    return frozen(_coherence)
+
+
+def _coherence(packets: int, d):
+    """``packet_coherence`` of the first ``packets`` packets of ``d``, as a 1-wide Float."""
     step = max(1, packets // COHERENCE_SAMPLE)
     Float = type(d[0])
     UInt32 = dr.uint32_array_t(Float)
@@ -1097,7 +1190,7 @@ def packet_coherence(d) -> float:
         inv = dr.rsqrt(dr.maximum(u[0] * u[0] + u[1] * u[1] + u[2] * u[2], 1e-30))
         m = [m[k] + u[k] * inv for k in range(3)]
     r = dr.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) / PACKET
-    return float(dr.mean(r)[0])
+    return dr.mean(r)
 
 
 def _pack(T: _Types, a, b):

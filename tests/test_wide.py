@@ -435,3 +435,39 @@ def test_query_loop_reads_the_coherence_once(monkeypatch):
     assert traverse.query_loop(wb, d_rand, True, False) == ("occluders", occluders.STRIDE[False])
     assert traverse.query_loop(wb, d_rand, True, False, occluders=False) == ("persistent", 1)
     assert traverse.query_loop(wb, d_cam, False, False)[0] == "packets"  # closest hit
+
+
+def test_replayed_loops_follow_each_call(monkeypatch):
+    """Evaluated plain and persistent queries replay a recorded loop (``dr.freeze``); a
+    replay answers as a traced call does for other trees, ray counts, options and
+    inputs of one value, and repeated calls replay instead of recording again. (The
+    same input arrays serve every call of a case: a recording also keys on the order
+    of its inputs' variable indices, so fresh arrays may record anew.)"""
+    rng = np.random.default_rng(21)
+    trees = [wide.collapse(median_split_bvh(*soup(rng, n)), 4) for n in (300, 900)]
+    cases = []
+    for j, n in ((0, 500), (0, 37), (1, 500)):
+        rays, active = _persistent_case(rng, n)
+        o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+        d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+        cases.append((trees[j], o, d, Float(rays[:, 6]), Float(rays[:, 7]), Bool(active)))
+
+    def run(freeze: str) -> list:
+        out = []
+        for wb, o, d, t0, t1, act in cases:
+            for persistent, order in (("0", "leaves"), ("0", "near"), ("1", "leaves")):
+                _opts(monkeypatch, freeze=freeze, persistent=persistent, any_order=order)
+                h = traverse.intersect(wb, o, d, t0, t1, active=act)
+                occ = traverse.occluded(wb, o, d, t0, t1, active=act)
+                _, nodes, _ = traverse.occluded(wb, o, d, Float(0.0), Float(np.inf), counters=True)
+                out.append([h.t, h.prim, h.u, h.v, occ, nodes])  # one-value tmin, tmax
+        return [[x.numpy() for x in row] for row in out]
+
+    traced = run("0")
+    run("1")
+    run("1")  # the second call of a recording may record it again (Dr.Jit's own rule)
+    recordings = traverse._frozen_wide().n_recordings
+    replayed = run("1")
+    assert traverse._frozen_wide().n_recordings == recordings  # replayed, not recorded
+    for a, b in zip(traced, replayed, strict=True):
+        assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b, strict=True))
