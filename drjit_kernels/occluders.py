@@ -179,12 +179,17 @@ def _rays(T, wb, o, d, tmin, tmax, active) -> tuple:
 
 def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
     """``ref`` with each candidate reference of ``cands`` tested, in order, where ``ok``
-    and still NONE."""
+    and still NONE. Each test is a symbolic ``if``: a packet whose lanes are all decided
+    (or have no candidate) skips it (with a select, every packet paid every test)."""
     tri = T.UInt64(wb.tri)
+
+    def test(ref, cand):
+        hit, *_ = tv._wide_triangle(T, tri, ray, cand, t1, ok)
+        return (dr.select(hit, cand, ref),)
+
     for cand in cands:
-        test = ok & (ref == NONE) & (cand != NONE)
-        hit, *_ = tv._wide_triangle(T, tri, ray, cand, t1, test)
-        ref = dr.select(hit, cand, ref)
+        todo = ok & (ref == NONE) & (cand != NONE)
+        (ref,) = dr.if_stmt((ref, cand), todo, test, lambda ref, cand: (ref,), label="trbvh_ref")
     return ref
 
 
