@@ -47,7 +47,9 @@ while-while round's waits cost more than they save); on coherent rays in large t
 take two rays per lane (``packets``). Evaluated any-hit queries on large batches first
 share occluders between rays (``occluders``: a sample of leaders traced, the rest tested
 against their occluders, and only the undecided traced), where a cost model expects it
-to pay. Calls inside symbolic loops (Mitsuba integrators) use the plain loop.
+to pay. Evaluated calls replay a ``dr.freeze`` recording of their loop instead of
+tracing it in Python again (``_wide_query``). Calls inside symbolic loops (Mitsuba
+integrators) use the plain loop.
 ``OPTS`` holds the lever switches the benchmark compares (README lever table).
 Counters: ``nodes`` = node fetches, ``boxes`` = child boxes tested (2 per binary node,
 non-empty slots of a wide one), ``tris`` = triangle tests, ``iters`` = loop trips of the
@@ -86,7 +88,9 @@ STACK_SIZE = 128
 # or "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes
 # whose ray is done take the next one every this many trips (a power of two);
 # occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
-# (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``).
+# (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
+# freeze: "1" evaluated plain and persistent queries replay a recorded loop, "0" they
+# trace it at every call (``_wide_query``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
