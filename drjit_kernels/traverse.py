@@ -603,8 +603,9 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
 
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active):
     """(types, (t, ref, u, v, nodes, boxes, tris, iters)) of ``loop`` ("packets",
-    "persistent" or "plain", ``query_loop``) on wide ``wb``; None for what the loop does
-    not give (counters without ``counters``, or from packets and persistent lanes).
+    "persistent" or "plain", ``query_loop``) on wide ``wb``; None for what the query does
+    not give (an any hit's t, u, v; counters without ``counters``, or from packets and
+    persistent lanes).
 
     Evaluated calls of the plain and persistent loops replay a recording of the loop
     (``dr.freeze``) instead of tracing it in Python again, which took 1.5-3 ms per call
@@ -625,13 +626,13 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     return T, tuple(outs.get(name) for name in _OUTPUTS)
 
 
-def _replays(o, d, tmin, tmax) -> bool:
-    """Whether a query replays a recorded loop (``_wide_query``): evaluated calls only
-    (not inside symbolic loops, nor inside another frozen function), without gradients,
-    unless ``OPTS["freeze"]`` is "0"."""
+def _replays(*inputs) -> bool:
+    """Whether a call on ``inputs`` replays a recording (``_wide_query``): evaluated calls
+    only (not inside symbolic loops, nor inside another frozen function), without
+    gradients, unless ``OPTS["freeze"]`` is "0"."""
     if OPTS["freeze"] == "0" or dr.flag(dr.JitFlag.SymbolicScope):
         return False
-    return not (dr.flag(dr.JitFlag.FreezingScope) or dr.grad_enabled(o, d, tmin, tmax))
+    return not (dr.flag(dr.JitFlag.FreezingScope) or dr.grad_enabled(*inputs))
 
 
 @functools.cache
@@ -1168,7 +1169,7 @@ def packet_coherence(d) -> float:
     packets = dr.width(d[0]) // PACKET
     if packets == 0:
         return 0.0
-    if _replays(d, d, d[0], d[0]):  # its 16 x 3 gathers took 0.4 ms per call to trace
+    if _replays(d):  # its 16 x 3 gathers took 0.4 ms per call to trace
         return float(_frozen_coherence()(packets, d)[0])
     return float(_coherence(packets, d)[0])
 
@@ -1181,7 +1182,8 @@ def _frozen_coherence():
 
 
 def _coherence(packets: int, d):
-    """``packet_coherence`` of the first ``packets`` packets of ``d``, as a 1-wide Float."""
+    """``packet_coherence`` of ``d`` (``packets``: its whole packets, a Python value, so
+    a recording's key), as a 1-wide Float."""
     step = max(1, packets // COHERENCE_SAMPLE)
     Float = type(d[0])
     UInt32 = dr.uint32_array_t(Float)
