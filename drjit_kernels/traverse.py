@@ -645,32 +645,17 @@ def _frozen_wide():
 def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> tuple:
     """The body ``_wide_query`` records: the loop's outputs by name (``_OUTPUTS``), those
     it gives only."""
+    from .wide import WideBvh
+
     loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi = key
     box, child, tri, ref_tri, node_q, child64 = arrays
-    wb = _WideView(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
+    # A tree of the recording's own (its report dict is no part of any key).
+    wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
     outs = _wide_outputs(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     return {name: x for name, x in zip(_OUTPUTS, outs, strict=True) if x is not None}
 
 
 _OUTPUTS = ("t", "ref", "u", "v", "nodes", "boxes", "tris", "iters")
-
-
-@dataclass
-class _WideView:
-    """What the loops read of a ``wide.WideBvh`` (rebuilt inside the recording from its
-    key and arrays: the tree itself holds a report dict that is no recording's key)."""
-
-    width: int
-    node_box: Any
-    node_child: Any
-    tri: Any
-    ref_tri: Any
-    num_triangles: int
-    stack_bound: int
-    node_q: Any
-    child64: Any
-    bounds_lo: tuple
-    bounds_hi: tuple
 
 
 def _wide_outputs(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
