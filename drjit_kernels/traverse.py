@@ -494,27 +494,30 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
     of a wide one), ``tris`` = ray/triangle tests, ``iters`` = loop trips of the ray.
     """
     loop, k = query_loop(bvh, d, False, counters)
-    if loop == "binary":
-        T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
-            bvh, o, d, tmin, tmax, False, counters, active
-        )
-        nb = nn * 2 if counters else None
-    else:
-        T, (t, ref, u, v, nn, nb, nt, ni) = _wide_query(
-            loop, bvh, o, d, tmin, tmax, False, counters, k, active
-        )
+    if loop != "binary":
+        return _wide_query(loop, bvh, o, d, tmin, tmax, False, counters, k, active)
+    T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
+        bvh, o, d, tmin, tmax, False, counters, active
+    )
+    return _hit(T, bvh, t, ref, u, v, (nn, nn * 2, nt, ni) if counters else None)
+
+
+def _hit(T: _Types, bvh, t, ref, u, v, counts: tuple | None) -> Hit:
+    """The ``Hit`` of a closest-hit loop's outputs (``ref``: the leaf-order reference hit,
+    NONE on a miss); ``counts`` = (nodes, boxes, tris, iters) or None."""
     valid = ref != NONE
     prim = dr.gather(T.UInt32, T.UInt32(bvh.ref_tri), ref, valid)
+    nodes, boxes, tris, iters = counts or (None,) * 4
     return Hit(
         t=dr.select(valid, t, dr.inf),
         prim=dr.select(valid, prim, NONE),
         u=dr.select(valid, u, 0.0),
         v=dr.select(valid, v, 0.0),
         valid=valid,
-        nodes=nn if counters else None,
-        tris=nt if counters else None,
-        iters=ni if counters else None,
-        boxes=nb if counters else None,
+        nodes=nodes,
+        tris=tris,
+        iters=iters,
+        boxes=boxes,
     )
 
 
@@ -590,40 +593,34 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
         if ref is not None:
             return ref, None, None
         loop, k = query_loop(bvh, d, True, counters, False, coherence)
-    if loop == "binary":
-        _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
-            bvh, o, d, tmin, tmax, True, counters, active
-        )
-    else:
-        _, (_, ref, _, _, nn, _, nt, _) = _wide_query(
-            loop, bvh, o, d, tmin, tmax, True, counters, k, active
-        )
+    if loop != "binary":
+        return _wide_query(loop, bvh, o, d, tmin, tmax, True, counters, k, active)
+    _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
+        bvh, o, d, tmin, tmax, True, counters, active
+    )
     return ref, nn, nt
 
 
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active):
-    """(types, (t, ref, u, v, nodes, boxes, tris, iters)) of ``loop`` ("packets",
-    "persistent" or "plain", ``query_loop``) on wide ``wb``; None for what the query does
-    not give (an any hit's t, u, v; counters without ``counters``, or from packets and
-    persistent lanes).
+    """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
+    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris) (any hit, ``_occluded_refs``).
 
-    Evaluated calls of the plain and persistent loops replay a recording of the loop
-    (``dr.freeze``) instead of tracing it in Python again, which took 1.5-3 ms per call
-    whatever the ray count (a 64-ray query on conference: 2.4-3.1 ms, Embree's 0.02 ms;
-    docs/platform-findings.md). The recording is keyed on everything the traced code
-    reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
-    ray count (the persistent lanes' queue length is a literal) and the thread count
+    Evaluated calls of the plain and persistent loops replay a recording of the loop and
+    its answer (``dr.freeze``) instead of tracing it in Python again, which took 1.5-3 ms
+    per call whatever the ray count (a 64-ray query on conference: 2.4-3.1 ms, Embree's
+    0.02 ms; docs/platform-findings.md). The recording is keyed on everything the traced
+    code reads as a Python value: the loop, the options (``OPTS``), the tree's scalars,
+    the ray count (the persistent lanes' queue length is a literal) and the thread count
     (their lane count)."""
-    T = _wide_types(wb, o)
     # Packets compact their stray rays (a count read back): a recording would keep its own.
     if loop == "packets" or not _replays(o, d, tmin, tmax):
-        return T, _wide_outputs(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+        return _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
            dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
            tuple(wb.bounds_lo), tuple(wb.bounds_hi))  # fmt: skip
     arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
-    outs = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
-    return T, tuple(outs.get(name) for name in _OUTPUTS)
+    out = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
+    return (out["ref"], out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
 
 
 def _replays(*inputs) -> bool:
@@ -642,38 +639,37 @@ def _frozen_wide():
     return frozen(_wide_replayed)
 
 
-def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> tuple:
-    """The body ``_wide_query`` records: the loop's outputs by name (``_OUTPUTS``), those
-    it gives only."""
+def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
+    """The body ``_wide_query`` records: its answer's arrays by name (a frozen function
+    returns arrays, not None), so the answer is finished in the loop's kernel."""
     from .wide import WideBvh
 
     loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi = key
     box, child, tri, ref_tri, node_q, child64 = arrays
     # A tree of the recording's own (its report dict is no part of any key).
     wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
-    outs = _wide_outputs(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
-    return {name: x for name, x in zip(_OUTPUTS, outs, strict=True) if x is not None}
+    ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+    fields = dict(zip(("ref", "nodes", "tris"), ans, strict=True)) if any_hit else vars(ans)
+    return {name: x for name, x in fields.items() if x is not None}
 
 
-_OUTPUTS = ("t", "ref", "u", "v", "nodes", "boxes", "tris", "iters")
-
-
-def _wide_outputs(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
-                  active) -> tuple:  # fmt: skip
-    """(t, ref, u, v, nodes, boxes, tris, iters) of ``loop`` traced here (``_wide_query``)."""
+def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
+                 active):  # fmt: skip
+    """``_wide_query``'s answer, traced here."""
     if loop == "packets":
-        _, (t, ref, u, v) = _packets().trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
-        nn = nb = nt = ni = None
+        T, (t, ref, u, v) = _packets().trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
+        counts = None
     elif loop == "persistent":
-        _, (t, ref, u, v) = _traverse_persistent(wb, o, d, tmin, tmax, any_hit, active)
-        nn = nb = nt = ni = None
+        T, (t, ref, u, v) = _traverse_persistent(wb, o, d, tmin, tmax, any_hit, active)
+        counts = None
     else:
-        _, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
+        T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
             wb, o, d, tmin, tmax, any_hit, counters, active
         )
-    if any_hit:  # the hit's distance and barycentrics are no answer of an any-hit query
-        t = u = v = nb = ni = None
-    return t, ref, u, v, nn, nb, nt, ni
+        counts = (nn, nb, nt, ni) if counters else None
+    if any_hit:
+        return (ref, counts[0], counts[2]) if counts else (ref, None, None)
+    return _hit(T, wb, t, ref, u, v, counts)
 
 
 # -- wide BVH (``wide.WideBvh``) ------------------------------------------------------
@@ -785,7 +781,7 @@ def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
     def plane(p, j):
         b = p * w + j
         q = T.UInt32(words[b // 8] >> (8 * (b % 8))) & 0xFF
-        return org[p % 3] + T.Float(q) * scale[p % 3]  # q*scale exact: as in quantise()
+        return org[p % 3] + T.Float(q) * scale[p % 3]  # q*scale exact: as in wide.quantise_dr
 
     return _slab_tests(ray, tmax, w, plane)
 
