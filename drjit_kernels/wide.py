@@ -172,11 +172,18 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
 
 
 def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:
-    """``quantise`` as Dr.Jit kernels (the same record layout and the same guarantees), so
-    quantised nodes cost ~10 ms instead of ~0.5 s of numpy on a 1M-triangle scene.
-    Exponents come from float64 bits (exact ``floor``/``ceil`` of ``log2``, where numpy's
-    rounded ``log2`` may be one off next to a power of two); the plane values are
-    corrected until their float32 dequantisation bounds the child, as in ``quantise``."""
+    """8-bit conservative child boxes (Ylitie et al. 2017 style), as UInt64 words per node:
+
+    ``[ox|oy] [oz|ex,ey,ez]`` then the six planes ``lo.x lo.y lo.z hi.x hi.y hi.z`` of
+    ``W`` bytes each, packed into ``6W/8`` words. A child plane is ``o + q * 2^(e-127)``
+    evaluated in float32 exactly as the traversal does; ``q`` is rounded down for ``lo``
+    and up for ``hi`` and then corrected until that float32 value lies outside the true
+    box, so a dequantised box always contains its child (never culls a hit).
+
+    Dr.Jit kernels: ~10 ms where the numpy version (now the tests' reference,
+    ``tests/oracles.py::quantise``) took ~0.5 s on a 1M-triangle scene. Exponents come
+    from float64 bits (exact ``floor``/``ceil`` of ``log2``, where numpy's rounded
+    ``log2`` may be one off next to a power of two)."""
     n, w, _ = boxes.shape
     F32, F64 = dr.float32_array_t(UInt64), dr.float64_array_t(UInt64)
     U32, I32 = dr.uint32_array_t(UInt64), dr.int32_array_t(UInt64)
@@ -251,56 +258,3 @@ def _next_down32(x, U32: type, F32: type):
     step = dr.select(x > 0, bits - 1, bits + 1)  # negative: one ulp larger in magnitude
     return dr.select(x == 0, dr.reinterpret_array(F32, U32(0x80000001)),
                      dr.reinterpret_array(F32, step))  # fmt: skip
-
-
-def _f32_sum(o: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """``o + q*s`` as float32 computes it (``q*s`` is exact: q < 256, s a power of two)."""
-    return (o.astype(np.float32) + (q.astype(np.float32) * s.astype(np.float32))).astype(np.float32)
-
-
-def quantise(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """8-bit conservative child boxes (Ylitie et al. 2017 style), as UInt64 words per node:
-
-    ``[ox|oy] [oz|ex,ey,ez]`` then the six planes ``lo.x lo.y lo.z hi.x hi.y hi.z`` of
-    ``W`` bytes each, packed into ``6W/8`` words. A child plane is ``o + q * 2^(e-127)``
-    evaluated in float32 exactly as the traversal does; ``q`` is rounded down for ``lo``
-    and up for ``hi`` and then corrected until that float32 value lies outside the true
-    box, so a dequantised box always contains its child (never culls a hit).
-    """
-    n, w, _ = boxes.shape
-    lo, hi = boxes[..., :3].astype(np.float64), boxes[..., 3:].astype(np.float64)
-    big = np.where(valid[..., None], 0.0, np.inf)
-    o = np.min(lo + big, 1)  # (N, 3) node origin = min over valid children
-    top = np.max(hi - big, 1)
-    ext = np.maximum(top - o, 0)
-    with np.errstate(divide="ignore"):
-        e = np.ceil(np.log2(np.maximum(ext / 254.0, 1e-38)))
-        # a step of at least one ulp of the node's largest coordinate, so one correction
-        # step after rounding always suffices
-        mag = np.maximum(np.abs(o), np.abs(top))
-        e_ulp = np.floor(np.log2(np.maximum(mag, 1e-38))) - 23
-    e = np.clip(np.maximum(e, e_ulp), -126, 127)
-    s = np.exp2(e)
-    o32 = o.astype(np.float32)
-    o32 = np.where(o32.astype(np.float64) > o, np.nextafter(o32, -np.inf), o32)  # o32 <= o
-    oo, ss = o32[:, None, :], s[:, None, :]
-    ql = np.floor((lo - oo) / ss)
-    qh = np.ceil((hi - oo) / ss)
-    for _ in range(3):
-        ql = np.where(_f32_sum(oo, ql, ss) > lo, ql - 1, ql)
-        qh = np.where(_f32_sum(oo, qh, ss) < hi, qh + 1, qh)
-    ql = np.where(valid[..., None], ql, 255)
-    qh = np.where(valid[..., None], qh, 0)
-    ok = ~valid[..., None] | ((ql >= 0) & (qh <= 255))
-    ok &= ~valid[..., None] | ((_f32_sum(oo, ql, ss) <= lo) & (_f32_sum(oo, qh, ss) >= hi))
-    if not ok.all():
-        raise ValueError("quantisation failed to bound a child box (degenerate coordinates?)")
-    out = np.zeros((n, 2 + 6 * w // 8), np.uint64)
-    head = np.zeros((n, 4), np.uint32)
-    head[:, :3] = o32.view(np.uint32)
-    bexp = (e + 127).astype(np.uint32)
-    head[:, 3] = bexp[:, 0] | (bexp[:, 1] << 8) | (bexp[:, 2] << 16)
-    out[:, :2] = head.view(np.uint64)
-    planes = np.concatenate([ql, qh], 2).transpose(0, 2, 1).astype(np.uint8)  # (N, 6, W)
-    out[:, 2:] = np.ascontiguousarray(planes).reshape(n, -1).view(np.uint64)
-    return out

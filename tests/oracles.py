@@ -433,3 +433,54 @@ def make_bvh(arrays: dict, root: int, num_triangles: int, bounds: Any, backend: 
         bounds_lo=tuple(map(float, b[:3])),
         bounds_hi=tuple(map(float, b[3:])),
     )
+
+
+# --------------------------------------------------------------------------- quantised nodes
+
+
+def _f32_sum(o: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``o + q*s`` as float32 computes it (``q*s`` is exact: q < 256, s a power of two)."""
+    return (o.astype(np.float32) + (q.astype(np.float32) * s.astype(np.float32))).astype(np.float32)
+
+
+def quantise(boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The 8-bit node records of ``wide.quantise_dr`` (its docstring has the layout), in
+    float64 numpy: rounded outwards, then corrected until each plane's float32
+    dequantisation lies outside the child box."""
+    n, w, _ = boxes.shape
+    lo, hi = boxes[..., :3].astype(np.float64), boxes[..., 3:].astype(np.float64)
+    big = np.where(valid[..., None], 0.0, np.inf)
+    o = np.min(lo + big, 1)  # (N, 3) node origin = min over valid children
+    top = np.max(hi - big, 1)
+    ext = np.maximum(top - o, 0)
+    with np.errstate(divide="ignore"):
+        e = np.ceil(np.log2(np.maximum(ext / 254.0, 1e-38)))
+        # a step of at least one ulp of the node's largest coordinate, so one correction
+        # step after rounding always suffices
+        mag = np.maximum(np.abs(o), np.abs(top))
+        e_ulp = np.floor(np.log2(np.maximum(mag, 1e-38))) - 23
+    e = np.clip(np.maximum(e, e_ulp), -126, 127)
+    s = np.exp2(e)
+    o32 = o.astype(np.float32)
+    o32 = np.where(o32.astype(np.float64) > o, np.nextafter(o32, -np.inf), o32)  # o32 <= o
+    oo, ss = o32[:, None, :], s[:, None, :]
+    ql = np.floor((lo - oo) / ss)
+    qh = np.ceil((hi - oo) / ss)
+    for _ in range(3):
+        ql = np.where(_f32_sum(oo, ql, ss) > lo, ql - 1, ql)
+        qh = np.where(_f32_sum(oo, qh, ss) < hi, qh + 1, qh)
+    ql = np.where(valid[..., None], ql, 255)
+    qh = np.where(valid[..., None], qh, 0)
+    ok = ~valid[..., None] | ((ql >= 0) & (qh <= 255))
+    ok &= ~valid[..., None] | ((_f32_sum(oo, ql, ss) <= lo) & (_f32_sum(oo, qh, ss) >= hi))
+    if not ok.all():
+        raise ValueError("quantisation failed to bound a child box (degenerate coordinates?)")
+    out = np.zeros((n, 2 + 6 * w // 8), np.uint64)
+    head = np.zeros((n, 4), np.uint32)
+    head[:, :3] = o32.view(np.uint32)
+    bexp = (e + 127).astype(np.uint32)
+    head[:, 3] = bexp[:, 0] | (bexp[:, 1] << 8) | (bexp[:, 2] << 16)
+    out[:, :2] = head.view(np.uint64)
+    planes = np.concatenate([ql, qh], 2).transpose(0, 2, 1).astype(np.uint8)  # (N, 6, W)
+    out[:, 2:] = np.ascontiguousarray(planes).reshape(n, -1).view(np.uint64)
+    return out

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from drjit.llvm import Array3f, Bool, Float
 from oracle_bvh import brute_force, median_split_bvh
+from oracles import quantise
 from test_traverse import _near_tie, _prims, occluded, random_rays, soup, trace, uv_sphere
 from trbvh.drjit_kernels import traverse, wide
 from trbvh.drjit_kernels.layout import LEAF_BIT
@@ -83,7 +84,8 @@ def test_wide_watertight(w, q):
 @pytest.mark.parametrize("w", [4, 8])
 def test_quantised_boxes_are_conservative(impl, w):
     """Far-from-origin, thin and flat boxes: the dequantised box contains the exact one;
-    the Dr.Jit kernels (``quantise_dr``, what ``collapse`` uses) give numpy's records."""
+    the Dr.Jit kernels (``quantise_dr``, what ``collapse`` uses) give the numpy
+    reference's records (``oracles.quantise``)."""
     rng = np.random.default_rng(4 + w)
     n = 300
     lo = rng.normal(0, 1, (n, w, 3)) * 10.0 ** rng.integers(-3, 6, (n, 1, 1))
@@ -92,7 +94,7 @@ def test_quantised_boxes_are_conservative(impl, w):
     boxes = np.concatenate([lo, lo + ext], 2).astype(np.float32)
     valid = rng.uniform(size=(n, w)) < 0.8
     valid[:, 0] = True
-    rec = wide.quantise(boxes, valid)
+    rec = quantise(boxes, valid)
     if impl == "drjit":
         from drjit.llvm import UInt64
 
