@@ -74,7 +74,7 @@ class _Packet:
         self.act = T.Bool(active)
         adaptive = tv.adaptive_scaling(wb)
         self.idx, self.rays, self.ok, self.t0 = [], [], [], []
-        self.strays = []  # per ray slot r > 0: the input rays traced on their own
+        self.strays = []  # per ray slot r > 0: the lanes whose ray r is traced on its own
         for r in range(k):
             idx = lane * k + r
             inside = idx < n
@@ -83,9 +83,7 @@ class _Packet:
             ok = tv._ray_ok(T, ray, g[3:6], g[7], _read(T.Bool, self.act, idx, inside, n) & inside)
             if r:  # a ray whose direction signs differ from ray 0's is traced on its own
                 same = _all([a == b for a, b in zip(ray.neg, self.rays[0].neg, strict=True)])
-                lanes = dr.compress(inside & ~same)
-                if dr.width(lanes):
-                    self.strays.append(lanes * k + r)
+                self.strays.append(inside & ~same)
                 ok = ok & same
             self.idx.append(idx)
             self.rays.append(ray)
@@ -162,7 +160,8 @@ def _tri_step(T, pk: _Packet, wd, st: list, res: list, live: list) -> None:
 def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
     """Closest (or any) hit of every ray, ``k`` rays per lane (while-while loop, as
     ``traverse._leaf_rounds``). Returns (T, (t, ref, u, v)) with one entry per input
-    ray, as ``traverse._traverse_persistent``."""
+    ray, as ``traverse._traverse_persistent``; a ray whose direction signs differ from
+    its lane's first ray is left a miss here (``add_strays`` traces it)."""
     T = tv._wide_types(wb, o)
     wd = tv._WideData(T, wb, any_hit)
     pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
@@ -220,17 +219,30 @@ def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
         for r in range(1, k):
             v = dr.select(slot == r, dr.gather(type(res[r][f]), res[r][f], lane), v)
         full.append(v)
-    for ids in pk.strays:
-        dr.eval(full)  # their packet's placeholder results first, then the real ones
-        _trace_strays(wb, pk, ids, any_hit, full)
     return T, tuple(full)
 
 
-def _trace_strays(wb, pk: _Packet, ids, any_hit: bool, full: list) -> None:
-    """Rays ``ids``, left out of their packets, traced one per lane; results into
-    ``full``."""
-    g = [_read(type(x), x, ids, True, pk.n) for x in pk.full]
-    act = _read(type(pk.act), pk.act, ids, True, pk.n)
-    _, out = tv._traverse_wide(wb, g[0:3], g[3:6], g[6], g[7], any_hit, False, act)
-    for x, y in zip(full, (out[5], out[6], out[7], out[8]), strict=True):
-        dr.scatter(x, y, ids)
+def add_strays(wb, o, d, tmin, tmax, any_hit: bool, k: int, active, ans):
+    """``ans`` (``traverse._wide_query``'s answer of ``trace_packets``, where the rays
+    left out of their packets are misses) with those rays traced one per lane. Their
+    indices are compacted here, outside the packet loop, so that loop reads nothing back
+    and replays like the others; each set is padded to a power of two with inactive
+    lanes, so its own (replayed) query records once per size class, not per count."""
+    T = tv._wide_types(wb, o)
+    pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
+    for r, mask in enumerate(pk.strays, start=1):
+        lanes = dr.compress(mask)
+        m = dr.width(lanes)
+        if m == 0:
+            continue
+        j = dr.arange(T.UInt32, 1 << (m - 1).bit_length())
+        live = j < dr.opaque(T.UInt32, m)  # a value, not a literal: one kernel for all m
+        ids = dr.gather(T.UInt32, lanes, j, live) * k + r
+        o2, d2, t0, t1, act = tv._gather_rays(ids, o, d, tmin, tmax, active)
+        part = tv._wide_query("plain", wb, o2, d2, t0, t1, any_hit, False, 1, act & live)
+        if any_hit:
+            dr.scatter(ans[0], part[0], ids, live)
+        else:
+            for f in ("t", "prim", "u", "v", "valid"):
+                dr.scatter(getattr(ans, f), getattr(part, f), ids, live)
+    return ans

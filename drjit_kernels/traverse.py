@@ -89,8 +89,8 @@ STACK_SIZE = 128
 # whose ray is done take the next one every this many trips (a power of two);
 # occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
-# freeze: "1" evaluated plain and persistent queries replay a recorded loop, "0" they
-# trace it at every call (``_wide_query``).
+# freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
+# at every call (``_wide_query``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -605,22 +605,25 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
     ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris) (any hit, ``_occluded_refs``).
 
-    Evaluated calls of the plain and persistent loops replay a recording of the loop and
-    its answer (``dr.freeze``) instead of tracing it in Python again, which took 1.5-3 ms
-    per call whatever the ray count (a 64-ray query on conference: 2.4-3.1 ms, Embree's
-    0.02 ms; docs/platform-findings.md). The recording is keyed on everything the traced
-    code reads as a Python value: the loop, the options (``OPTS``), the tree's scalars,
-    the ray count (the persistent lanes' queue length is a literal) and the thread count
+    Evaluated calls replay a recording of the loop and its answer (``dr.freeze``)
+    instead of tracing it in Python again, which took 1.5-3 ms per call whatever the ray
+    count (a 64-ray query on conference: 2.4-3.1 ms, Embree's 0.02 ms;
+    docs/platform-findings.md). The recording is keyed on everything the traced code
+    reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
+    ray count (the persistent lanes' queue length is a literal) and the thread count
     (their lane count)."""
-    # Packets compact their stray rays (a count read back): a recording would keep its own.
-    if loop == "packets" or not _replays(o, d, tmin, tmax):
-        return _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
-    key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
-           dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
-           tuple(wb.bounds_lo), tuple(wb.bounds_hi))  # fmt: skip
-    arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
-    out = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
-    return (out["ref"], out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
+    if not _replays(o, d, tmin, tmax):
+        ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+    else:
+        key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
+               dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
+               tuple(wb.bounds_lo), tuple(wb.bounds_hi))  # fmt: skip
+        arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
+        out = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
+        ans = (out["ref"], out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
+    if loop == "packets":  # its stray rays, compacted by a count read back: outside
+        ans = _packets().add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
+    return ans
 
 
 def _replays(*inputs) -> bool:

@@ -440,11 +440,14 @@ def test_query_loop_reads_the_coherence_once(monkeypatch):
 
 
 def test_replayed_loops_follow_each_call(monkeypatch):
-    """Evaluated plain and persistent queries replay a recorded loop (``dr.freeze``); a
-    replay answers as a traced call does for other trees, ray counts, options and
+    """Evaluated queries on wide trees replay a recorded loop (``dr.freeze``); a replay
+    answers as a traced call does for other trees, ray counts, options and
     inputs of one value, and repeated calls replay instead of recording again. (The
     same input arrays serve every call of a case: a recording also keys on the order
     of its inputs' variable indices, so fresh arrays may record anew.)"""
+    # (persistent, packets, any_order): the plain loop in both orders, persistent lanes,
+    # and two rays per lane (random rays: many strays, traced apart in padded sets).
+    loops = (("0", "0", "leaves"), ("0", "0", "near"), ("1", "0", "leaves"), ("0", "2", "leaves"))
     rng = np.random.default_rng(21)
     trees = [wide.collapse(median_split_bvh(*soup(rng, n)), 4) for n in (300, 900)]
     cases = []
@@ -457,8 +460,8 @@ def test_replayed_loops_follow_each_call(monkeypatch):
     def run(freeze: str) -> list:
         out = []
         for wb, o, d, t0, t1, act in cases:
-            for persistent, order in (("0", "leaves"), ("0", "near"), ("1", "leaves")):
-                _opts(monkeypatch, freeze=freeze, persistent=persistent, any_order=order)
+            for persistent, k, order in loops:
+                _opts(monkeypatch, freeze=freeze, persistent=persistent, packets=k, any_order=order)
                 h = traverse.intersect(wb, o, d, t0, t1, active=act)
                 occ = traverse.occluded(wb, o, d, t0, t1, active=act)
                 _, nodes, _ = traverse.occluded(wb, o, d, Float(0.0), Float(np.inf), counters=True)
