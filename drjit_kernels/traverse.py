@@ -571,14 +571,15 @@ def query_loop(
 
 
 def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
-    ref, nn, nt = _occluded_refs(bvh, o, d, tmin, tmax, counters, active)
-    hit = ref != NONE
+    hit, nn, nt = _occluded_refs(bvh, o, d, tmin, tmax, counters, active, hit_only=True)
     return (hit, nn, nt) if counters else hit
 
 
-def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True):
+def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True,
+                   hit_only=False):  # fmt: skip
     """(ref, nodes, tris) of an any-hit query: the reference of a triangle hit (NONE where
-    none is) and the counters (None without ``counters``). ``occluders``: as in
+    none is) and the counters (None without ``counters``); with ``hit_only``, whether
+    there is one (a Bool) instead of its reference. ``occluders``: as in
     ``query_loop``; under "auto" the shared-occluder path runs its cost model first and
     may decline (``occluders.occluded_refs``), and the query takes its usual loop."""
     coherence = functools.cache(lambda: packet_coherence(d))
@@ -591,19 +592,23 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
         check = coherence if OPTS["occluders"] == "auto" else None
         ref = _occluders().occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
         if ref is not None:
-            return ref, None, None
+            return (ref != NONE if hit_only else ref), None, None
         loop, k = query_loop(bvh, d, True, counters, False, coherence)
     if loop != "binary":
-        return _wide_query(loop, bvh, o, d, tmin, tmax, True, counters, k, active)
+        return _wide_query(loop, bvh, o, d, tmin, tmax, True, counters, k, active, hit_only)
     _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
         bvh, o, d, tmin, tmax, True, counters, active
     )
-    return ref, nn, nt
+    return (ref != NONE if hit_only else ref), nn, nt
 
 
-def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active):
+def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active,
+                hit_only: bool = False):  # fmt: skip
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
-    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris) (any hit, ``_occluded_refs``).
+    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris) (any hit, ``_occluded_refs``;
+    with ``hit_only``, a Bool in place of ``ref``, which a replayed loop then computes in
+    its own kernel rather than a second one over every ray: 0.2 ms of the Cornell box's
+    13-ms camera query, and it writes a byte per ray instead of four).
 
     Evaluated calls replay a recording of the loop and its answer (``dr.freeze``)
     instead of tracing it in Python again, which took 1.5-3 ms per call whatever the ray
@@ -612,17 +617,23 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
     ray count (the persistent lanes' queue length is a literal) and the thread count
     (their lane count)."""
+    # The packet loop's stray rays are scattered back by reference: it answers with refs.
+    fold = hit_only and loop != "packets"
     if not _replays(o, d, tmin, tmax):
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+        fold = False
     else:
         key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
                dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
-               tuple(wb.bounds_lo), tuple(wb.bounds_hi))  # fmt: skip
+               tuple(wb.bounds_lo), tuple(wb.bounds_hi), fold)  # fmt: skip
         arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
         out = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
-        ans = (out["ref"], out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
+        first = out["hit"] if fold else out.get("ref")
+        ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
     if loop == "packets":  # its stray rays, compacted by a count read back: outside
         ans = _packets().add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
+    if hit_only and not fold:
+        ans = (ans[0] != NONE, *ans[1:])
     return ans
 
 
@@ -647,12 +658,15 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
     returns arrays, not None), so the answer is finished in the loop's kernel."""
     from .wide import WideBvh
 
-    loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi = key
+    loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi, fold = key
     box, child, tri, ref_tri, node_q, child64 = arrays
     # A tree of the recording's own (its report dict is no part of any key).
     wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
     ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
-    fields = dict(zip(("ref", "nodes", "tris"), ans, strict=True)) if any_hit else vars(ans)
+    if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
+        ans = (ans[0] != NONE, *ans[1:])
+    names = ("hit" if fold else "ref", "nodes", "tris")
+    fields = dict(zip(names, ans, strict=True)) if any_hit else vars(ans)
     return {name: x for name, x in fields.items() if x is not None}
 
 
