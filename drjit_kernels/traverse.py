@@ -90,7 +90,8 @@ STACK_SIZE = 128
 # occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
 # freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
-# at every call (``_wide_query``).
+# at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
+# queue at once, at most (``_queue_chunk``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -107,6 +108,7 @@ OPTS = {
     "swap_every": "4",
     "occluders": "auto",
     "freeze": "1",
+    "chunk": "16",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -1156,6 +1158,7 @@ COHERENT = 0.9
 # Small trees have short rays, whose swap costs more than the idle lanes it saves
 # (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
 PERSISTENT_MIN_NODES = 4096
+CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``_queue_chunk``)
 
 
 def packet_coherence(d) -> float:
@@ -1203,16 +1206,34 @@ def _pack(T: _Types, a, b):
     return T.UInt64(bits[0]) | (T.UInt64(bits[1]) << 32)
 
 
+def _queue_chunk(n: int) -> int:
+    """Rays a persistent lane claims from the queue at once, for a batch of ``n``:
+    ``OPTS["chunk"]``, fewer where the batch is small. Why chunks: the queue's counter is
+    one cache line that both threads' packets increment (a locked add), and claimed ray
+    by ray it took 8% of kitchen's diffuse closest-hit kernel in a CPU-time profile
+    (perf: the samples after the ``lock xadd``); 16 at a time, closest hit on incoherent
+    rays ran 5-10% faster (README lever table). The cost is a tail: when the queue runs
+    dry, a lane still holds up to ``chunk - 1`` rays of its own, so a batch keeps at
+    least ``CHUNKS_PER_LANE`` chunks per active lane (16 per thread)."""
+    chunk = int(OPTS["chunk"])
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
+    lanes = PACKET * max(1, dr.thread_count())
+    return max(1, min(chunk, n // (CHUNKS_PER_LANE * lanes)))
+
+
 def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     """Persistent lanes (after Aila & Laine 2009): a lane whose ray is finished takes the
     next one from a shared queue (``dr.scatter_inc`` on one counter), so a 16-lane packet
     keeps all its lanes busy until the queue runs dry instead of waiting for its slowest
-    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). Which lane traces which
-    ray varies from run to run; each ray's result does not. Rays go in as 4 x UInt64 (o,
-    d, tmin, tmax; an inactive ray gets tmax = NaN, which ``_ray_ok`` refuses), results
-    come out as 2 x UInt64, so a swap costs 6 memory operations; it is a symbolic ``if``,
-    skipped by packets in which no lane has finished. Each trip then takes one combined
-    node + triangle step (``OPTS["persistent_step"]``). Returns (t, ref, u, v)."""
+    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). A lane claims
+    ``_queue_chunk`` consecutive rays at a time and traces them one after another. Which
+    lane traces which ray varies from run to run; each ray's result does not. Rays go in
+    as 4 x UInt64 (o, d, tmin, tmax; an inactive ray gets tmax = NaN, which ``_ray_ok``
+    refuses), results come out as 2 x UInt64, so a swap costs 6 memory operations; it is
+    a symbolic ``if``, skipped by packets in which no lane has finished. Each trip then
+    takes one combined node + triangle step (``OPTS["persistent_step"]``). Returns (t,
+    ref, u, v)."""
     T = _wide_types(wb, o)
     wd = _WideData(T, wb, any_hit, persistent=True)
     adaptive = adaptive_scaling(wb)
@@ -1231,17 +1252,21 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     counter = dr.zeros(T.UInt32, 1)
     zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
     idle = _Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
-    state = (zero + NONE, zero, zero + NONE, zero,
+    chunk = _queue_chunk(n)
+    state = (zero + NONE, zero, zero, zero + NONE, zero,
              dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + NONE, fz, fz,
              zero, *idle)  # fmt: skip
 
-    def swap(done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs):
+    def swap(done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs):
         """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
         wr = done & (rid != NONE)
         dr.scatter(res[0], _pack(T, t, ref), rid, wr)
         dr.scatter(res[1], _pack(T, u, v), rid, wr)
-        nxt = dr.select(done, dr.scatter_inc(counter, zero, done), nxt)
-        load = done & (nxt < n)
+        claim = done & (nxt >= end)
+        base = dr.scatter_inc(counter, zero, claim) * chunk
+        nxt = dr.select(claim, base, nxt)
+        end = dr.select(claim, dr.minimum(base + chunk, n), end)
+        load = done & (nxt < end)
         g = []
         for j in range(4):
             g += _split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
@@ -1253,7 +1278,8 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         t, ref = dr.select(load, g[7], t), dr.select(load, NONE, ref)
         u, v = dr.select(load, fz, u), dr.select(load, fz, v)
         rid = dr.select(done, dr.select(load, nxt, NONE), rid)
-        return (done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs)
+        nxt = dr.select(load, nxt + 1, nxt)
+        return (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs)
 
     def cond(rid, nxt, *rest):
         return (rid != NONE) | (nxt < n)
@@ -1262,15 +1288,15 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     if period < 1 or period & (period - 1):
         raise ValueError(f"swap_every must be a power of two, got {period}")
 
-    def body(rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, trip, *rs):
+    def body(rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip, *rs):
         done = ~_alive(cur, tc, te, ref, any_hit)
         # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
         # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
         # in most), for at most ``period - 1`` idle trips per ray (README lever table).
         if period > 1:
             done = done & ((trip & (period - 1)) == 0)
-        _, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
-            (done, rid, nxt, cur, sp, tc, te, t, ref, u, v, *rs),
+        _, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
+            (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs),
             done,
             swap,
             lambda *a: a,
@@ -1283,7 +1309,7 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         else:
             _leaf_rounds(T, wd, ray, st, any_hit, False)
         cur, sp, stack, tc, te, t, ref, u, v = st[:9]
-        return (rid, nxt, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
+        return (rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
 
     dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
     (t, ref), (u, v) = _split64(T, res[0]), _split64(T, res[1])

@@ -155,19 +155,29 @@ def _query(wb, rays, active, any_hit: bool):
     return [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "valid")]
 
 
-@pytest.mark.parametrize("step,swap", [("combined", "4"), ("combined", "1"), ("rounds", "1")])
+@pytest.mark.parametrize(
+    "step,swap,chunk",
+    [("combined", "4", "1"), ("combined", "1", "1"), ("rounds", "1", "1"),
+     ("combined", "4", "16"), ("combined", "1", "7")],
+)  # fmt: skip
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
-def test_persistent_lanes_match_plain_loop(n_rays, step, swap, monkeypatch):
+def test_persistent_lanes_match_plain_loop(n_rays, step, swap, chunk, monkeypatch):
     # The tree has quantised nodes, and with quantised="auto" the persistent lanes read
     # them while the plain loop reads the float boxes: conservative boxes, the same hits.
+    # Lanes claiming rays in chunks (one chunk per 32 rays allowed here, so 5000 rays
+    # take chunks of 16 or 7, the last one short) hand out every ray once.
+    monkeypatch.setattr(traverse, "CHUNKS_PER_LANE", 1)
     rng = np.random.default_rng(n_rays)
     pos, idx = soup(rng, 600)
     wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
     rays, active = _persistent_case(rng, n_rays)
     _opts(monkeypatch, persistent="0")
     plain = [_query(wb, rays, active, a) for a in (False, True)]
-    _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap, quantised="auto")
+    _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap, quantised="auto",
+          chunk=chunk)  # fmt: skip
     assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
+    if n_rays == 5000:  # up to 16 threads: 5000 rays allow chunks of 16
+        assert traverse._queue_chunk(n_rays) == int(chunk)
     pers = [_query(wb, rays, active, a) for a in (False, True)]
     for a, b in zip(plain[0], pers[0], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
