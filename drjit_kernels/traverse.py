@@ -105,7 +105,7 @@ OPTS = {
     "packets": "auto",
     "pop": "early",
     "persistent_step": "combined",
-    "swap_every": "4",
+    "swap_every": "2",
     "occluders": "auto",
     "freeze": "1",
     "chunk": "16",
@@ -1292,7 +1292,8 @@ def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         done = ~_alive(cur, tc, te, ref, any_hit)
         # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
         # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
-        # in most), for at most ``period - 1`` idle trips per ray (README lever table).
+        # in most), for at most ``period - 1`` idle trips per ray (README lever table:
+        # 4 while lanes claimed rays one by one, 2 since they claim chunks).
         if period > 1:
             done = done & ((trip & (period - 1)) == 0)
         _, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
