@@ -91,7 +91,8 @@ STACK_SIZE = 128
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
 # freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
 # at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
-# queue at once, at most (``_queue_chunk``).
+# queue at once, at most (``_queue_chunk``); step_order: a combined step's order, "tri"
+# (the pending triangle, then a node) or "node" (``_combined_step``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -109,6 +110,7 @@ OPTS = {
     "occluders": "auto",
     "freeze": "1",
     "chunk": "16",
+    "step_order": "tri",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -849,6 +851,7 @@ class _WideData:
         use_q = wb.node_q is not None and (mode == "1" or (mode == "auto" and persistent))
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
+        self.any_hit = any_hit
         self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
         self.leaves = 2 if OPTS["leaves"] == "2" else 1  # per while-while round
 
@@ -1037,15 +1040,27 @@ def _leaf_rounds(T, wd, ray, st, any_hit: bool, counters: bool):
 
 def _combined_step(T, wd, ray, st: list, counters: bool) -> None:
     """One trip of the combined loop on ``st`` (as in ``_leaf_rounds``), updated in place:
-    a node step for lanes without pending triangles, then one triangle test for lanes
-    with one pending (a lane that reaches a leaf starts on it in the same trip)."""
+    one triangle test for lanes with one pending, then a node step for lanes without
+    (a lane that finishes its leaf goes on in the same trip). Each lane takes the same
+    steps in the same order as node-first trips would (``OPTS["step_order"] = "node"``),
+    grouped differently: a trip's triangle and node addresses now both come from the
+    trip before, so the core overlaps their cache misses, where node-first made the
+    triangle loads wait for the node visit's tests and sort (persistent lanes, diffuse
+    and random rays: closest hit 1.0-1.15x, README lever table)."""
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+    tri_first = OPTS["step_order"] == "tri"
+    if tri_first:
+        s = [tc, te, t, ref, u, v, nt]
+        _tri_step(T, wd, ray, s, counters)
+        tc, te, t, ref, u, v, nt = s
     s = [cur, sp, stack, tc, te, t, nn, nb]
-    _node_step(T, wd, ray, s, counters, (tc >= te) & (cur != NONE))
+    # Any hit: a lane whose triangle just hit is done (it would have left the loop).
+    _node_step(T, wd, ray, s, counters, _unhit((tc >= te) & (cur != NONE), ref, wd.any_hit))
     cur, sp, stack, tc, te, t, nn, nb = s
-    s = [tc, te, t, ref, u, v, nt]
-    _tri_step(T, wd, ray, s, counters)
-    tc, te, t, ref, u, v, nt = s
+    if not tri_first:
+        s = [tc, te, t, ref, u, v, nt]
+        _tri_step(T, wd, ray, s, counters)
+        tc, te, t, ref, u, v, nt = s
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni + 1 if counters else ni]
 
 

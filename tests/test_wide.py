@@ -185,6 +185,31 @@ def test_persistent_lanes_match_plain_loop(n_rays, step, swap, chunk, monkeypatc
     assert not pers[1][~active].any() and not pers[0][4][~active].any()
 
 
+def test_combined_step_orders_take_the_same_steps(monkeypatch):
+    """A combined trip's two orders (``traverse.OPTS["step_order"]``) group the same
+    per-lane steps differently: the same hits and the same node and triangle counts,
+    on the combined loop and on persistent lanes."""
+    rng = np.random.default_rng(8)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 600)), 4)
+    rays, active = _persistent_case(rng, 3000)
+    o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+    d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+    args = (wb, o, d, Float(rays[:, 6]), Float(rays[:, 7]))
+    out = {}
+    for order in ("node", "tri"):
+        _opts(monkeypatch, step_order=order, structure="combined", persistent="0")
+        h = traverse.intersect(*args, counters=True, active=Bool(active))
+        occ, nodes, tris = traverse.occluded(*args, counters=True, active=Bool(active))
+        row = [getattr(h, f).numpy() for f in ("t", "prim", "nodes", "tris")]
+        row += [occ.numpy(), nodes.numpy(), tris.numpy()]
+        _opts(monkeypatch, structure="while_while", persistent="1")
+        h = traverse.intersect(*args, active=Bool(active))
+        out[order] = row + [h.t.numpy(), h.prim.numpy(), _query(wb, rays, active, True)]
+    assert out["tri"][2].sum() > 0 and out["tri"][3].sum() > 0
+    for a, b in zip(out["node"], out["tri"], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
 def test_root_visit_with_broadcast_loads_matches(n_rays, monkeypatch):
     """The ``root=broadcast`` switch (the root's loads from a literal address) gives the
