@@ -46,7 +46,7 @@ def use_packets(
     conference and kitchen 1.1-1.35x the per-ray loop, museum-composite level; any hit
     0.6-1.0x (a packet waits for its last ray's occluder), incoherent rays 0.7-0.8x.
     Never inside symbolic loops (an integrator traces one ray per lane) nor with
-    counters (they are per ray). ``coherence``: as in ``traverse.use_persistent``."""
+    counters (they are per ray). ``coherence``: as in ``persistent.use_persistent``."""
     mode = tv.OPTS["packets"]
     if mode == "0" or counters or dr.flag(dr.JitFlag.SymbolicScope):
         return 0
@@ -160,7 +160,7 @@ def _tri_step(T, pk: _Packet, wd, st: list, res: list, live: list) -> None:
 def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
     """Closest (or any) hit of every ray, ``k`` rays per lane (while-while loop, as
     ``traverse._leaf_rounds``). Returns (T, (t, ref, u, v)) with one entry per input
-    ray, as ``traverse._traverse_persistent``; a ray whose direction signs differ from
+    ray, as ``persistent.trace_persistent``; a ray whose direction signs differ from
     its lane's first ray is left a miss here (``add_strays`` traces it)."""
     T = tv._wide_types(wb, o)
     wd = tv._WideData(T, wb, any_hit)

@@ -40,10 +40,10 @@ inner node loop until every lane of the packet holds a leaf, then an inner trian
 which beat the single combined loop above. Any-hit queries visit leaf children first
 (``_descend``). A node visit reads the stack's top two entries before its box tests, so
 its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
-queries on incoherent rays take persistent lanes (``use_persistent``,
-``_traverse_persistent``): a shared ray queue keeps every lane of a packet busy, each trip
-one node and one triangle step (the combined loop: with the queue refilling lanes, a
-while-while round's waits cost more than they save); on coherent rays in large trees they
+queries on incoherent rays take persistent lanes (``persistent``): a shared ray queue
+keeps every lane of a packet busy, each trip one triangle and one node step (the
+combined loop: with the queue refilling lanes, a while-while round's waits cost more
+than they save); on coherent rays in large trees they
 take two rays per lane (``packets``). Evaluated any-hit queries on large batches first
 share occluders between rays (``occluders``: a sample of leaders traced, the rest tested
 against their occluders, and only the undecided traced), where a cost model expects it
@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,7 +74,7 @@ STACK_SIZE = 128
 # per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes, "0",
 # "1" or "auto" (persistent lanes only; all need a WideBvh built with quantised=True);
 # sort_rays: Morton-sort rays before tracing;
-# persistent: "0" / "1" / "auto" (see ``use_persistent``); any_order: child order of
+# persistent: "0" / "1" / "auto" (see ``persistent.use_persistent``); any_order: child order of
 # any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
 # "select" (gather all six planes, then select); leaves: leaves per while-while round,
@@ -91,7 +90,7 @@ STACK_SIZE = 128
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
 # freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
 # at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
-# queue at once, at most (``_queue_chunk``); step_order: a combined step's order, "tri"
+# queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's order, "tri"
 # (the pending triangle, then a node) or "node" (``_combined_step``).
 OPTS = {
     "structure": "while_while",
@@ -552,14 +551,20 @@ def _occluders():
     return occluders
 
 
+def _persistent():
+    from . import persistent  # imports this module: a late import avoids the cycle
+
+    return persistent
+
+
 def query_loop(
     bvh, d, any_hit: bool, counters: bool, occluders: bool = True, coherence=None
 ) -> tuple[str, int]:
     """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane
     (leader stride for "occluders"): "binary" (a ``layout.Bvh``), "occluders" (any hit,
     ``occluders.use_occluders``, unless ``occluders`` is False), "packets"
-    (``packets.use_packets``), "persistent" (``use_persistent``) or "plain". The one place
-    the dispatch order lives; the rules share one read of ``packet_coherence``
+    (``packets.use_packets``), "persistent" (``persistent.use_persistent``) or "plain".
+    The one place the dispatch order lives; the rules share one read of ``packet_coherence``
     (``coherence``: a caller's cached read of it, for a second dispatch of one call)."""
     if isinstance(bvh, Bvh):
         return "binary", 1
@@ -569,7 +574,7 @@ def query_loop(
             return "occluders", stride
     if k := _packets().use_packets(bvh, d, any_hit, counters, coherence):
         return "packets", k
-    if use_persistent(bvh, d, any_hit, counters, coherence):
+    if _persistent().use_persistent(bvh, d, any_hit, counters, coherence):
         return "persistent", 1
     return "plain", 1
 
@@ -681,7 +686,7 @@ def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool,
         T, (t, ref, u, v) = _packets().trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
         counts = None
     elif loop == "persistent":
-        T, (t, ref, u, v) = _traverse_persistent(wb, o, d, tmin, tmax, any_hit, active)
+        T, (t, ref, u, v) = _persistent().trace_persistent(wb, o, d, tmin, tmax, any_hit, active)
         counts = None
     else:
         T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
@@ -1136,44 +1141,9 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     return T, out
 
 
-def use_persistent(
-    bvh, d, any_hit: bool, counters: bool, coherence: Callable[[], float] | None = None
-) -> bool:
-    """Whether a query on ``bvh`` takes the persistent-lane path (``_traverse_persistent``).
-
-    Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
-    traces each lane's own ray; there is nothing to redistribute). ``OPTS["persistent"]``:
-    "0" never, "1" always, "auto" for queries on incoherent rays (``packet_coherence`` <
-    ``COHERENT``) in trees of at least ``PERSISTENT_MIN_NODES`` wide nodes. Measured
-    against the plain loop on the same rays (README lever table), with one combined step
-    per trip and swaps every ``OPTS["swap_every"]`` trips: closest hit on diffuse and
-    random rays 1.0-1.5x on conference, kitchen, museum-composite; any hit 1.15-1.5x on
-    conference and museum-composite, kitchen 0.9-1.1x; camera rays 0.7x (their packets
-    are already coherent) and the Cornell box ~0.7x (short rays: the swap costs as much
-    as the traversal), hence the "auto" rule. ``coherence``: returns
-    ``packet_coherence(d)``, read only if the rule needs it (``query_loop`` shares it)."""
-    mode = OPTS["persistent"]
-    if mode == "0" or counters or isinstance(bvh, Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
-        return False
-    if dr.backend_v(d[0]) != dr.JitBackend.LLVM:  # the lane count is sized for LLVM_BLOCK
-        return False
-    if dr.flag(dr.JitFlag.FreezingScope):  # the "auto" rule reads a statistic back
-        return mode == "1"
-    if mode == "1":
-        return True
-    if dr.width(d[0]) < 4 * PACKET:
-        return False
-    big = dr.width(bvh.node_child) // bvh.width >= PERSISTENT_MIN_NODES
-    return big and (coherence or (lambda: packet_coherence(d)))() < COHERENT
-
-
 COHERENCE_SAMPLE = 2048  # packets that packet_coherence reads (32K rays)
 PACKET = 16  # lanes per LLVM vector with AVX-512 (what the coherence statistic groups)
 COHERENT = 0.9
-# Small trees have short rays, whose swap costs more than the idle lanes it saves
-# (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
-PERSISTENT_MIN_NODES = 4096
-CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``_queue_chunk``)
 
 
 def packet_coherence(d) -> float:
@@ -1213,120 +1183,3 @@ def _coherence(packets: int, d):
         m = [m[k] + u[k] * inv for k in range(3)]
     r = dr.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) / PACKET
     return dr.mean(r)
-
-
-def _pack(T: _Types, a, b):
-    """Two 32-bit values (Float or UInt32) as one UInt64: ``a`` low, ``b`` high."""
-    bits = [x if dr.is_integral_v(x) else dr.reinterpret_array(T.UInt32, x) for x in (a, b)]
-    return T.UInt64(bits[0]) | (T.UInt64(bits[1]) << 32)
-
-
-def _queue_chunk(n: int) -> int:
-    """Rays a persistent lane claims from the queue at once, for a batch of ``n``:
-    ``OPTS["chunk"]``, fewer where the batch is small. Why chunks: the queue's counter is
-    one cache line that both threads' packets increment (a locked add), and claimed ray
-    by ray it took 8% of kitchen's diffuse closest-hit kernel in a CPU-time profile
-    (perf: the samples after the ``lock xadd``); 16 at a time, closest hit on incoherent
-    rays ran 5-10% faster (README lever table). The cost is a tail: when the queue runs
-    dry, a lane still holds up to ``chunk - 1`` rays of its own, so a batch keeps at
-    least ``CHUNKS_PER_LANE`` chunks per active lane (16 per thread)."""
-    chunk = int(OPTS["chunk"])
-    if chunk < 1:
-        raise ValueError(f"chunk must be at least 1, got {chunk}")
-    lanes = PACKET * max(1, dr.thread_count())
-    return max(1, min(chunk, n // (CHUNKS_PER_LANE * lanes)))
-
-
-def _traverse_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
-    """Persistent lanes (after Aila & Laine 2009): a lane whose ray is finished takes the
-    next one from a shared queue (``dr.scatter_inc`` on one counter), so a 16-lane packet
-    keeps all its lanes busy until the queue runs dry instead of waiting for its slowest
-    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). A lane claims
-    ``_queue_chunk`` consecutive rays at a time and traces them one after another. Which
-    lane traces which ray varies from run to run; each ray's result does not. Rays go in
-    as 4 x UInt64 (o, d, tmin, tmax; an inactive ray gets tmax = NaN, which ``_ray_ok``
-    refuses), results come out as 2 x UInt64, so a swap costs 6 memory operations; it is
-    a symbolic ``if``, skipped by packets in which no lane has finished. Each trip then
-    takes one combined node + triangle step (``OPTS["persistent_step"]``). Returns (t,
-    ref, u, v)."""
-    T = _wide_types(wb, o)
-    wd = _WideData(T, wb, any_hit, persistent=True)
-    adaptive = adaptive_scaling(wb)
-    n = dr.width((o, d, tmin, tmax))
-    f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
-    f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
-    # Structure of arrays: packing is one element-wise kernel, no scatter.
-    rays = [_pack(T, f[2 * j], f[2 * j + 1]) for j in range(4)]
-    res = [dr.zeros(T.UInt64, n), dr.zeros(T.UInt64, n)]
-    dr.eval(rays, res)
-    # Dr.Jit's LLVM backend makes one block per thread for kernels of up to 2 * LLVM_BLOCK
-    # lanes per thread and runs a block's packets one after another: the first packet of
-    # each block drains the shared queue and the others find it empty, so each thread
-    # gets one persistent packet.
-    lanes = max(1, min(n, LLVM_BLOCK * max(1, dr.thread_count())))
-    counter = dr.zeros(T.UInt32, 1)
-    zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
-    idle = _Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
-    chunk = _queue_chunk(n)
-    state = (zero + NONE, zero, zero, zero + NONE, zero,
-             dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + NONE, fz, fz,
-             zero, *idle)  # fmt: skip
-
-    def swap(done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs):
-        """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
-        wr = done & (rid != NONE)
-        dr.scatter(res[0], _pack(T, t, ref), rid, wr)
-        dr.scatter(res[1], _pack(T, u, v), rid, wr)
-        claim = done & (nxt >= end)
-        base = dr.scatter_inc(counter, zero, claim) * chunk
-        nxt = dr.select(claim, base, nxt)
-        end = dr.select(claim, dr.minimum(base + chunk, n), end)
-        load = done & (nxt < end)
-        g = []
-        for j in range(4):
-            g += _split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
-        ray = _Ray(T, g[0:3], g[3:6], g[6], adaptive=adaptive)
-        ok = _ray_ok(T, ray, g[3:6], g[7], load)
-        rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
-        cur = dr.select(load, dr.select(ok, zero, NONE), cur)
-        sp, tc, te = (dr.select(load, zero, x) for x in (sp, tc, te))
-        t, ref = dr.select(load, g[7], t), dr.select(load, NONE, ref)
-        u, v = dr.select(load, fz, u), dr.select(load, fz, v)
-        rid = dr.select(done, dr.select(load, nxt, NONE), rid)
-        nxt = dr.select(load, nxt + 1, nxt)
-        return (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs)
-
-    def cond(rid, nxt, *rest):
-        return (rid != NONE) | (nxt < n)
-
-    period = int(OPTS["swap_every"])
-    if period < 1 or period & (period - 1):
-        raise ValueError(f"swap_every must be a power of two, got {period}")
-
-    def body(rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip, *rs):
-        done = ~_alive(cur, tc, te, ref, any_hit)
-        # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
-        # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
-        # in most), for at most ``period - 1`` idle trips per ray (README lever table:
-        # 4 while lanes claimed rays one by one, 2 since they claim chunks).
-        if period > 1:
-            done = done & ((trip & (period - 1)) == 0)
-        _, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
-            (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs),
-            done,
-            swap,
-            lambda *a: a,
-            label="trbvh_swap",
-        )
-        st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
-        ray = _Ray(T, None, None, None, state=tuple(rs), adaptive=adaptive)
-        if OPTS["persistent_step"] == "combined":
-            _combined_step(T, wd, ray, st, False)
-        else:
-            _leaf_rounds(T, wd, ray, st, any_hit, False)
-        cur, sp, stack, tc, te, t, ref, u, v = st[:9]
-        return (rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
-
-    dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
-    (t, ref), (u, v) = _split64(T, res[0]), _split64(T, res[1])
-    return T, (t, dr.reinterpret_array(T.UInt32, ref), u, v)

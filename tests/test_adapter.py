@@ -291,11 +291,11 @@ def test_path_integrator_split_option():
         mi.load_dict({"type": "trbvh_stats", "accel": "mitsuba", "split": "on"})
 
 
-@pytest.mark.parametrize("persistent", ["1", "auto"])
-def test_adapter_persistent_lanes_match_plain_loop(persistent, monkeypatch):
+@pytest.mark.parametrize("mode", ["1", "auto"])
+def test_adapter_persistent_lanes_match_plain_loop(mode, monkeypatch):
     # The Mitsuba (AD) variant's types through the persistent path, incl. analytic shapes
     # merged after the triangle hit and a partly inactive mask.
-    from trbvh.drjit_kernels import traverse
+    from trbvh.drjit_kernels import persistent, traverse
 
     scene = small_cornell(ANALYTIC)
     acc = TrbvhAccel(scene, builder=median_split_bvh)
@@ -304,9 +304,9 @@ def test_adapter_persistent_lanes_match_plain_loop(persistent, monkeypatch):
     monkeypatch.setitem(traverse.OPTS, "persistent", "0")
     plain = acc.ray_intersect_preliminary(ray, active)
     want = [plain.t.numpy(), plain.prim_index.numpy(), plain.shape_index.numpy()]
-    monkeypatch.setitem(traverse.OPTS, "persistent", persistent)
-    monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
-    assert traverse.use_persistent(acc.bvh, ray.d, False, False)
+    monkeypatch.setitem(traverse.OPTS, "persistent", mode)
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    assert persistent.use_persistent(acc.bvh, ray.d, False, False)
     got = acc.ray_intersect_preliminary(ray, active)
     have = [got.t.numpy(), got.prim_index.numpy(), got.shape_index.numpy()]
     for a, b in zip(want, have, strict=True):

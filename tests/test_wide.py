@@ -8,7 +8,7 @@ from drjit.llvm import Array3f, Bool, Float
 from oracle_bvh import brute_force, median_split_bvh
 from oracles import quantise
 from test_traverse import _near_tie, _prims, occluded, random_rays, soup, trace, uv_sphere
-from trbvh.drjit_kernels import traverse, wide
+from trbvh.drjit_kernels import persistent, traverse, wide
 from trbvh.drjit_kernels.layout import LEAF_BIT
 
 CASES = [pytest.param(w, q, id=f"w{w}{'q' if q else ''}") for w, q in
@@ -166,7 +166,7 @@ def test_persistent_lanes_match_plain_loop(n_rays, step, swap, chunk, monkeypatc
     # them while the plain loop reads the float boxes: conservative boxes, the same hits.
     # Lanes claiming rays in chunks (one chunk per 32 rays allowed here, so 5000 rays
     # take chunks of 16 or 7, the last one short) hand out every ray once.
-    monkeypatch.setattr(traverse, "CHUNKS_PER_LANE", 1)
+    monkeypatch.setattr(persistent, "CHUNKS_PER_LANE", 1)
     rng = np.random.default_rng(n_rays)
     pos, idx = soup(rng, 600)
     wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
@@ -175,9 +175,9 @@ def test_persistent_lanes_match_plain_loop(n_rays, step, swap, chunk, monkeypatc
     plain = [_query(wb, rays, active, a) for a in (False, True)]
     _opts(monkeypatch, persistent="1", persistent_step=step, swap_every=swap, quantised="auto",
           chunk=chunk)  # fmt: skip
-    assert traverse.use_persistent(wb, [Float(rays[:, 3])], True, False)
+    assert persistent.use_persistent(wb, [Float(rays[:, 3])], True, False)
     if n_rays == 5000:  # up to 16 threads: 5000 rays allow chunks of 16
-        assert traverse._queue_chunk(n_rays) == int(chunk)
+        assert persistent.queue_chunk(n_rays) == int(chunk)
     pers = [_query(wb, rays, active, a) for a in (False, True)]
     for a, b in zip(plain[0], pers[0], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
@@ -244,13 +244,13 @@ def test_persistent_rule(monkeypatch):
     assert traverse.packet_coherence(d_rand) < 0.5
     assert traverse.packet_coherence(d_par) == pytest.approx(1.0, abs=1e-6)
     assert traverse.OPTS["persistent"] == "auto"
-    assert not traverse.use_persistent(wb, d_rand, False, False)  # small tree: plain loop
-    monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
-    assert traverse.use_persistent(wb, d_rand, False, False)
-    assert not traverse.use_persistent(wb, d_par, False, False)  # coherent: plain loop
-    assert traverse.use_persistent(wb, d_rand, True, False)  # any hit too
-    assert not traverse.use_persistent(wb, d_rand, False, True)  # counters: plain loop
-    assert not traverse.use_persistent(binary, d_rand, False, False)
+    assert not persistent.use_persistent(wb, d_rand, False, False)  # small tree: plain loop
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    assert persistent.use_persistent(wb, d_rand, False, False)
+    assert not persistent.use_persistent(wb, d_par, False, False)  # coherent: plain loop
+    assert persistent.use_persistent(wb, d_rand, True, False)  # any hit too
+    assert not persistent.use_persistent(wb, d_rand, False, True)  # counters: plain loop
+    assert not persistent.use_persistent(binary, d_rand, False, False)
 
 
 @pytest.mark.parametrize("persistent", ["0", "1"])
@@ -453,7 +453,7 @@ def test_query_loop_reads_the_coherence_once(monkeypatch):
     d_cam = [Float(cam[:, 3 + k]) for k in range(3)]
     d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
     monkeypatch.setattr(packets, "MIN_NODES", 1)
-    monkeypatch.setattr(traverse, "PERSISTENT_MIN_NODES", 1)
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
     reads = []
     real = traverse.packet_coherence
     monkeypatch.setattr(traverse, "packet_coherence", lambda d: reads.append(1) or real(d))
@@ -495,8 +495,8 @@ def test_replayed_loops_follow_each_call(monkeypatch):
     def run(freeze: str) -> list:
         out = []
         for wb, o, d, t0, t1, act in cases:
-            for persistent, k, order in loops:
-                _opts(monkeypatch, freeze=freeze, persistent=persistent, packets=k, any_order=order)
+            for lanes, k, order in loops:
+                _opts(monkeypatch, freeze=freeze, persistent=lanes, packets=k, any_order=order)
                 h = traverse.intersect(wb, o, d, t0, t1, active=act)
                 occ = traverse.occluded(wb, o, d, t0, t1, active=act)
                 _, nodes, _ = traverse.occluded(wb, o, d, Float(0.0), Float(np.inf), counters=True)

@@ -1,0 +1,174 @@
+"""Persistent lanes (after Aila & Laine 2009): a shared ray queue that keeps every lane
+of a packet busy on incoherent rays.
+
+A 16-lane packet of incoherent rays waits for its slowest ray: SIMD efficiency 0.25-0.5
+on diffuse and random rays (README traversal table). Here a lane whose ray is finished
+takes the next one from a queue shared by all lanes, so a packet runs full until the
+queue is dry. Each trip is one combined triangle + node step (``traverse._combined_step``),
+finished lanes swap every ``OPTS["swap_every"]``-th trip, and a lane claims
+``queue_chunk`` rays at a time. Only evaluated calls on the LLVM backend take this path
+(``use_persistent``): the lane count is sized for Dr.Jit's LLVM blocks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import drjit as dr
+
+from . import traverse as tv
+
+# Small trees have short rays, whose swap costs more than the idle lanes it saves
+# (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
+MIN_NODES = 4096
+CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``queue_chunk``)
+
+
+def use_persistent(
+    bvh, d, any_hit: bool, counters: bool, coherence: Callable[[], float] | None = None
+) -> bool:
+    """Whether a query on ``bvh`` takes the persistent-lane path (``trace_persistent``).
+
+    Only wide BVHs without counters, outside symbolic loops/calls (an integrator's loop
+    traces each lane's own ray; there is nothing to redistribute).
+    ``traverse.OPTS["persistent"]``: "0" never, "1" always, "auto" for queries on
+    incoherent rays (``traverse.packet_coherence`` < ``traverse.COHERENT``) in trees of
+    at least ``MIN_NODES`` wide nodes. Measured against the plain loop on the same rays
+    (README lever table), with one combined step per trip and swaps every
+    ``traverse.OPTS["swap_every"]`` trips: closest hit on diffuse and random rays
+    1.0-1.5x on conference, kitchen, museum-composite; any hit 1.15-1.5x on conference
+    and museum-composite, kitchen 0.9-1.1x; camera rays 0.7x (their packets are already
+    coherent) and the Cornell box ~0.7x (short rays: the swap costs as much as the
+    traversal), hence the "auto" rule. ``coherence``: returns
+    ``traverse.packet_coherence(d)``, read only if the rule needs it (``traverse.query_loop``
+    shares it)."""
+    mode = tv.OPTS["persistent"]
+    if mode == "0" or counters or isinstance(bvh, tv.Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
+        return False
+    if dr.backend_v(d[0]) != dr.JitBackend.LLVM:  # the lane count is sized for traverse.LLVM_BLOCK
+        return False
+    if dr.flag(dr.JitFlag.FreezingScope):  # the "auto" rule reads a statistic back
+        return mode == "1"
+    if mode == "1":
+        return True
+    if dr.width(d[0]) < 4 * tv.PACKET:
+        return False
+    big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
+    return big and (coherence or (lambda: tv.packet_coherence(d)))() < tv.COHERENT
+
+
+def _pack(T: tv._Types, a, b):
+    """Two 32-bit values (Float or UInt32) as one UInt64: ``a`` low, ``b`` high."""
+    bits = [x if dr.is_integral_v(x) else dr.reinterpret_array(T.UInt32, x) for x in (a, b)]
+    return T.UInt64(bits[0]) | (T.UInt64(bits[1]) << 32)
+
+
+def queue_chunk(n: int) -> int:
+    """Rays a persistent lane claims from the queue at once, for a batch of ``n``:
+    ``traverse.OPTS["chunk"]``, fewer where the batch is small. Why chunks: the queue's
+    counter is one cache line that both threads' packets increment (a locked add), and
+    claimed ray by ray it took 8% of kitchen's diffuse closest-hit kernel in a CPU-time
+    profile (perf: the samples after the ``lock xadd``); 16 at a time, closest hit on
+    incoherent rays ran 5-10% faster (README lever table). The cost is a tail: when the
+    queue runs dry, a lane still holds up to ``chunk - 1`` rays of its own, so a batch
+    keeps at least ``CHUNKS_PER_LANE`` chunks per active lane (16 per thread)."""
+    chunk = int(tv.OPTS["chunk"])
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
+    lanes = tv.PACKET * max(1, dr.thread_count())
+    return max(1, min(chunk, n // (CHUNKS_PER_LANE * lanes)))
+
+
+def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
+    """Persistent lanes (after Aila & Laine 2009): a lane whose ray is finished takes the next
+    one from a shared queue (``dr.scatter_inc`` on one counter), so a 16-lane packet
+    keeps all its lanes busy until the queue runs dry instead of waiting for its slowest
+    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). A lane claims
+    ``queue_chunk`` consecutive rays at a time and traces them one after another. Which
+    lane traces which ray varies from run to run; each ray's result does not. Rays go in
+    as 4 x UInt64 (o, d, tmin, tmax; an inactive ray gets tmax = NaN, which
+    ``traverse._ray_ok`` refuses), results come out as 2 x UInt64, so a swap costs 6
+    memory operations; it is a symbolic ``if``, skipped by packets in which no lane has
+    finished. Each trip then takes one combined node + triangle step
+    (``traverse.OPTS["persistent_step"]``). Returns (t, ref, u, v)."""
+    T = tv._wide_types(wb, o)
+    wd = tv._WideData(T, wb, any_hit, persistent=True)
+    adaptive = tv.adaptive_scaling(wb)
+    n = dr.width((o, d, tmin, tmax))
+    f = [T.Float(x) + dr.zeros(T.Float, n) for x in (*o, *d, tmin)]
+    f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
+    # Structure of arrays: packing is one element-wise kernel, no scatter.
+    rays = [_pack(T, f[2 * j], f[2 * j + 1]) for j in range(4)]
+    res = [dr.zeros(T.UInt64, n), dr.zeros(T.UInt64, n)]
+    dr.eval(rays, res)
+    # Dr.Jit's LLVM backend makes one block per thread for kernels of up to 2 * LLVM_BLOCK
+    # lanes per thread and runs a block's packets one after another: the first packet of
+    # each block drains the shared queue and the others find it empty, so each thread
+    # gets one persistent packet.
+    lanes = max(1, min(n, tv.LLVM_BLOCK * max(1, dr.thread_count())))
+    counter = dr.zeros(T.UInt32, 1)
+    zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
+    idle = tv._Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
+    chunk = queue_chunk(n)
+    state = (zero + tv.NONE, zero, zero, zero + tv.NONE, zero,
+             dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + tv.NONE, fz, fz,
+             zero, *idle)  # fmt: skip
+
+    def swap(done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs):
+        """Write the finished ray's result, load the lane's next ray (lanes ``done``)."""
+        wr = done & (rid != tv.NONE)
+        dr.scatter(res[0], _pack(T, t, ref), rid, wr)
+        dr.scatter(res[1], _pack(T, u, v), rid, wr)
+        claim = done & (nxt >= end)
+        base = dr.scatter_inc(counter, zero, claim) * chunk
+        nxt = dr.select(claim, base, nxt)
+        end = dr.select(claim, dr.minimum(base + chunk, n), end)
+        load = done & (nxt < end)
+        g = []
+        for j in range(4):
+            g += tv._split64(T, dr.gather(T.UInt64, rays[j], nxt, load))
+        ray = tv._Ray(T, g[0:3], g[3:6], g[6], adaptive=adaptive)
+        ok = tv._ray_ok(T, ray, g[3:6], g[7], load)
+        rs = [dr.select(load, a, b) for a, b in zip(ray.state(), rs, strict=True)]
+        cur = dr.select(load, dr.select(ok, zero, tv.NONE), cur)
+        sp, tc, te = (dr.select(load, zero, x) for x in (sp, tc, te))
+        t, ref = dr.select(load, g[7], t), dr.select(load, tv.NONE, ref)
+        u, v = dr.select(load, fz, u), dr.select(load, fz, v)
+        rid = dr.select(done, dr.select(load, nxt, tv.NONE), rid)
+        nxt = dr.select(load, nxt + 1, nxt)
+        return (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs)
+
+    def cond(rid, nxt, *rest):
+        return (rid != tv.NONE) | (nxt < n)
+
+    period = int(tv.OPTS["swap_every"])
+    if period < 1 or period & (period - 1):
+        raise ValueError(f"swap_every must be a power of two, got {period}")
+
+    def body(rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip, *rs):
+        done = ~tv._alive(cur, tc, te, ref, any_hit)
+        # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
+        # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
+        # in most), for at most ``period - 1`` idle trips per ray (README lever table:
+        # 4 while lanes claimed rays one by one, 2 since they claim chunks).
+        if period > 1:
+            done = done & ((trip & (period - 1)) == 0)
+        _, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs = dr.if_stmt(
+            (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs),
+            done,
+            swap,
+            lambda *a: a,
+            label="trbvh_swap",
+        )
+        st = [cur, sp, stack, tc, te, t, ref, u, v, zero, zero, zero, zero]
+        ray = tv._Ray(T, None, None, None, state=tuple(rs), adaptive=adaptive)
+        if tv.OPTS["persistent_step"] == "combined":
+            tv._combined_step(T, wd, ray, st, False)
+        else:
+            tv._leaf_rounds(T, wd, ray, st, any_hit, False)
+        cur, sp, stack, tc, te, t, ref, u, v = st[:9]
+        return (rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
+
+    dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
+    (t, ref), (u, v) = tv._split64(T, res[0]), tv._split64(T, res[1])
+    return T, (t, dr.reinterpret_array(T.UInt32, ref), u, v)
