@@ -80,17 +80,15 @@ def queue_chunk(n: int) -> int:
 
 
 def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
-    """Persistent lanes (after Aila & Laine 2009): a lane whose ray is finished takes the next
-    one from a shared queue (``dr.scatter_inc`` on one counter), so a 16-lane packet
-    keeps all its lanes busy until the queue runs dry instead of waiting for its slowest
-    ray (SIMD efficiency 0.25-0.5 on incoherent rays otherwise). A lane claims
+    """The persistent-lane loop (module docstring) on the rays (o, d, tmin, tmax):
+    returns (t, ref, u, v). The queue is one counter (``dr.scatter_inc``); a lane claims
     ``queue_chunk`` consecutive rays at a time and traces them one after another. Which
     lane traces which ray varies from run to run; each ray's result does not. Rays go in
     as 4 x UInt64 (o, d, tmin, tmax; an inactive ray gets tmax = NaN, which
     ``traverse._ray_ok`` refuses), results come out as 2 x UInt64, so a swap costs 6
     memory operations; it is a symbolic ``if``, skipped by packets in which no lane has
-    finished. Each trip then takes one combined node + triangle step
-    (``traverse.OPTS["persistent_step"]``). Returns (t, ref, u, v)."""
+    finished. Each trip then takes one combined triangle + node step
+    (``traverse.OPTS["persistent_step"]``, ``traverse._combined_step``)."""
     T = tv._wide_types(wb, o)
     wd = tv._WideData(T, wb, any_hit, persistent=True)
     adaptive = tv.adaptive_scaling(wb)
