@@ -66,7 +66,7 @@ def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None =
     mode = tv.OPTS["occluders"]
     if mode == "0" or counters or dr.flag(dr.JitFlag.SymbolicScope):
         return 0
-    if dr.flag(dr.JitFlag.FreezingScope):
+    if dr.flag(dr.JitFlag.FreezingScope):  # the passes read sizes back
         return 0
     if mode != "auto":
         stride = int(mode)
@@ -95,12 +95,12 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
     traces a subset in full and returns its references."""
     T = tv._wide_types(wb, o)
-    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
-    bottom = rays(len(sizes) - 1)
     if check is None:
-        ref, popular = trace(*bottom), None
+        sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
+        ref, popular = trace(*rays(len(sizes) - 1)), None
     else:
-        ref, popular = _sample(T, wb, bottom, stride, sizes[0], check() >= tv.COHERENT)
+        coherent = check() >= tv.COHERENT
+        sizes, rays, ref, popular = _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent)
         if ref is None:
             return None
     if len(sizes) == 1:  # the bottom level is every ray: all traced already
@@ -118,9 +118,17 @@ def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     """Whether ``occluded_refs`` with ``check`` takes the passes on these rays (what the
     cost model says, for reports)."""
     T = tv._wide_types(wb, o)
-    sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
     coherent = tv.packet_coherence(d) >= tv.COHERENT
-    return _sample(T, wb, rays(len(sizes) - 1), stride, sizes[0], coherent)[0] is not None
+    return _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent)[2] is not None
+
+
+def _decide(T, wb, rays: tuple, stride: int, coherent: bool) -> tuple:
+    """(the levels' sizes, level -> its rays, the bottom level's references and their
+    ``_popular`` set) of ``rays`` (o, d, tmin, tmax, active): the bottom level traced
+    with counters as the cost model's sample (``_sample``); references and set None
+    where the model turns the passes down."""
+    sizes, level = _levels(T, wb, rays, stride)
+    return (sizes, level, *_sample(T, wb, level(len(sizes) - 1), stride, sizes[0], coherent))
 
 
 def _levels(T, wb, rays: tuple, stride: int) -> tuple:

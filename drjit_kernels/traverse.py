@@ -43,8 +43,8 @@ its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
 queries on incoherent rays take persistent lanes (``persistent``): a shared ray queue
 keeps every lane of a packet busy, each trip one triangle and one node step (the
 combined loop: with the queue refilling lanes, a while-while round's waits cost more
-than they save); on coherent rays in large trees they
-take two rays per lane (``packets``). Evaluated any-hit queries on large batches first
+than they save); on coherent rays in large trees they take two rays per lane
+(``packets``). Evaluated any-hit queries on large batches first
 share occluders between rays (``occluders``: a sample of leaders traced, the rest tested
 against their occluders, and only the undecided traced), where a cost model expects it
 to pay. Evaluated calls replay a ``dr.freeze`` recording of their loop instead of
@@ -59,6 +59,7 @@ ray (all loops together).
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -73,9 +74,9 @@ STACK_SIZE = 128
 # structure: "while_while" (Aila & Laine) or "combined" (one loop, node + triangle phase
 # per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes, "0",
 # "1" or "auto" (persistent lanes only; all need a WideBvh built with quantised=True);
-# sort_rays: Morton-sort rays before tracing;
-# persistent: "0" / "1" / "auto" (see ``persistent.use_persistent``); any_order: child order of
-# any-hit queries, "leaves" (leaf children first, then nearest) or "near" (nearest first);
+# sort_rays: Morton-sort rays before tracing; persistent: "0" / "1" / "auto" (see
+# ``persistent.use_persistent``); any_order: child order of any-hit queries, "leaves"
+# (leaf children first, then nearest) or "near" (nearest first);
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
 # "select" (gather all six planes, then select); leaves: leaves per while-while round,
 # "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept);
@@ -90,8 +91,8 @@ STACK_SIZE = 128
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
 # freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
 # at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
-# queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's order, "tri"
-# (the pending triangle, then a node) or "node" (``_combined_step``).
+# queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's
+# order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -539,22 +540,10 @@ def occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     return _occluded(bvh, o, d, tmin, tmax, counters, active)
 
 
-def _packets():
-    from . import packets  # imports this module: a late import avoids the cycle
-
-    return packets
-
-
-def _occluders():
-    from . import occluders  # imports this module: a late import avoids the cycle
-
-    return occluders
-
-
-def _persistent():
-    from . import persistent  # imports this module: a late import avoids the cycle
-
-    return persistent
+def _late(name: str):
+    """The module of loop ``name`` ("packets", "occluders" or "persistent"): each imports
+    this one, so it is imported late, at its first use, which avoids the cycle."""
+    return importlib.import_module(f".{name}", __package__)
 
 
 def query_loop(
@@ -570,11 +559,11 @@ def query_loop(
         return "binary", 1
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
     if any_hit and occluders:
-        if stride := _occluders().use_occluders(bvh, d, counters, coherence):
+        if stride := _late("occluders").use_occluders(bvh, d, counters, coherence):
             return "occluders", stride
-    if k := _packets().use_packets(bvh, d, any_hit, counters, coherence):
+    if k := _late("packets").use_packets(bvh, d, any_hit, counters, coherence):
         return "packets", k
-    if _persistent().use_persistent(bvh, d, any_hit, counters, coherence):
+    if _late("persistent").use_persistent(bvh, d, any_hit, counters, coherence):
         return "persistent", 1
     return "plain", 1
 
@@ -599,7 +588,7 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
             return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False)[0]
 
         check = coherence if OPTS["occluders"] == "auto" else None
-        ref = _occluders().occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
+        ref = _late("occluders").occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
         if ref is not None:
             return (ref != NONE if hit_only else ref), None, None
         loop, k = query_loop(bvh, d, True, counters, False, coherence)
@@ -626,21 +615,21 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
     ray count (the persistent lanes' queue length is a literal) and the thread count
     (their lane count)."""
-    # The packet loop's stray rays are scattered back by reference: it answers with refs.
-    fold = hit_only and loop != "packets"
-    if not _replays(o, d, tmin, tmax):
+    replays = _replays(o, d, tmin, tmax)
+    # Not for the packet loop: its stray rays are scattered back by reference.
+    fold = hit_only and replays and loop != "packets"
+    if not replays:
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
-        fold = False
     else:
         key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
                dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
                tuple(wb.bounds_lo), tuple(wb.bounds_hi), fold)  # fmt: skip
         arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
-        out = _frozen_wide()(key, arrays, o, d, tmin, tmax, active)
+        out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active)
         first = out["hit"] if fold else out.get("ref")
         ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
     if loop == "packets":  # its stray rays, compacted by a count read back: outside
-        ans = _packets().add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
+        ans = _late("packets").add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
     if hit_only and not fold:
         ans = (ans[0] != NONE, *ans[1:])
     return ans
@@ -656,10 +645,11 @@ def _replays(*inputs) -> bool:
 
 
 @functools.cache
-def _frozen_wide():
+def _frozen(fn):
+    """``backend.frozen(fn)``, made once per function (its recordings live in it)."""
     from .backend import frozen
 
-    return frozen(_wide_replayed)
+    return frozen(fn)
 
 
 def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
@@ -683,10 +673,12 @@ def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool,
                  active):  # fmt: skip
     """``_wide_query``'s answer, traced here."""
     if loop == "packets":
-        T, (t, ref, u, v) = _packets().trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
+        T, (t, ref, u, v) = _late("packets").trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
         counts = None
     elif loop == "persistent":
-        T, (t, ref, u, v) = _persistent().trace_persistent(wb, o, d, tmin, tmax, any_hit, active)
+        T, (t, ref, u, v) = _late("persistent").trace_persistent(
+            wb, o, d, tmin, tmax, any_hit, active
+        )
         counts = None
     else:
         T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
@@ -1156,15 +1148,8 @@ def packet_coherence(d) -> float:
     if packets == 0:
         return 0.0
     if _replays(d):  # its 16 x 3 gathers took 0.4 ms per call to trace
-        return float(_frozen_coherence()(packets, d)[0])
+        return float(_frozen(_coherence)(packets, d)[0])
     return float(_coherence(packets, d)[0])
-
-
-@functools.cache
-def _frozen_coherence():
-    from .backend import frozen
-
-    return frozen(_coherence)
 
 
 def _coherence(packets: int, d):

@@ -506,8 +506,9 @@ def test_replayed_loops_follow_each_call(monkeypatch):
     traced = run("0")
     run("1")
     run("1")  # the second call of a recording may record it again (Dr.Jit's own rule)
-    recordings = traverse._frozen_wide().n_recordings
+    frozen = traverse._frozen(traverse._wide_replayed)
+    recordings = frozen.n_recordings
     replayed = run("1")
-    assert traverse._frozen_wide().n_recordings == recordings  # replayed, not recorded
+    assert frozen.n_recordings == recordings  # replayed, not recorded
     for a, b in zip(traced, replayed, strict=True):
         assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b, strict=True))
