@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from . import machine
 from .cmd_build import add_build_options, config_from
 from .scenes import builtin_scene_triangles, corpus_paths
 
@@ -87,6 +88,7 @@ def table(rows: list, vs: bool) -> str:
         line += f" {mtris:.2f} | {r['sah_initial']:.2f} -> {r['sah']:.2f} (-{drop:.0f}%) |"
         lines.append(line)
     lines.append(
-        f"\nthreads: {os.cpu_count()} cores, backend {rows[0][1]['backend'] if rows else '-'}"
+        f"\nthreads: {os.cpu_count()} cores, backend {rows[0][1]['backend'] if rows else '-'}; "
+        f"{machine.describe()}"
     )
     return "\n".join(lines)

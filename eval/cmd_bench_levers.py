@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from trbvh.plugin.accel import DEFAULT_WIDTH, TrbvhAccel, default_builder
     from trbvh.plugin.triangles import scene_triangles
 
+    from . import machine
     from .cmd_bench_trace import load_scenes
     from .rays import ray_sets
 
@@ -117,5 +118,5 @@ def run(args: argparse.Namespace) -> int:
         traverse.OPTS.clear()
         traverse.OPTS.update(base)
     print(f"\nclock: {args.clock}; ratio = Mitsuba's time / ours (same run); threads: "
-          f"{dr.thread_count()}")  # fmt: skip
+          f"{dr.thread_count()}; {machine.describe()}")  # fmt: skip
     return 0

@@ -342,6 +342,8 @@ def table(rows: list[dict]) -> str:
 def run(args: argparse.Namespace) -> int:
     import drjit as dr
 
+    from . import machine
+
     if args.rays < 1:
         raise ValueError("--rays must be >= 1")
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
@@ -360,7 +362,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
     else:
         print(table(rows))
-        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}")
+        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}; "
+              f"{machine.describe()}")  # fmt: skip
         if width:
             print()
             print(bound_table(rows))

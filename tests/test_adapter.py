@@ -11,7 +11,7 @@ import pytest
 import trbvh.plugin  # noqa: F401  (variant + integrators; conftest set up libLLVM)
 from conftest import shared_scenes_dir
 from oracle_bvh import median_split_bvh
-from trbvh.eval import cli
+from trbvh.eval import cli, machine
 from trbvh.eval.images import frac_within, read_exr, write_exr
 from trbvh.plugin.accel import MitsubaAccel, TrbvhAccel, make_accel
 from trbvh.plugin.integrators import set_accel
@@ -197,6 +197,16 @@ def test_bench_build_reports_first_and_best_builds(capsys):
     row = next(r for r in out.splitlines() if r.startswith("| terrain-spheres |"))
     best, first = (float(x) for x in row.strip("|").split("|")[2:4])
     assert 0 < best <= first
+    assert f"{machine.describe()}" in out  # the table says which CPU made it
+
+
+def test_machine_cpu_name(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9B45\n")
+    assert machine.cpu_name(info) == "AMD EPYC 9B45"
+    info.write_text("processor\t: 0\nmodel name\t:\n")  # empty: fall back, never ""
+    assert machine.cpu_name(info) and machine.cpu_name(info) != "AMD EPYC 9B45"
+    assert machine.cpu_name(tmp_path / "missing")
 
 
 def test_trace_cli_bad_input(tmp_path):
@@ -361,15 +371,20 @@ def test_bench_trace_cli_rows(capsys):
 
     assert "| plain / plain |" in table(rows)
     assert bound_table(rows).count("| cornell-box |") == 3
+    args = ["bench-trace", "cornell-box", "--rays", "500", "--repeat", "1", "--sets", "random"]
+    assert cli.main(args) == 0
+    assert machine.describe() in capsys.readouterr().out  # the Markdown footer names the CPU
 
 
 def test_bench_levers_cli(capsys):
     args = ["bench-levers", "cornell-box", "", "persistent=1,any_order=near", "quantised=1",
             "--rays", "2000", "--repeat", "1", "--sets", "random", "--clock", "cpu"]  # fmt: skip
     assert cli.main(args) == 0
-    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| cornell-box")]
+    out = capsys.readouterr().out
+    rows = [r for r in out.splitlines() if r.startswith("| cornell-box")]
     assert len(rows) == 3
     assert all(r.rstrip(" |").endswith("| 0") for r in rows)  # every variant: same hits
+    assert machine.describe() in out
     from trbvh.drjit_kernels import traverse
 
     assert traverse.OPTS["persistent"] == "auto"  # switches restored
