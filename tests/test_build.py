@@ -322,7 +322,9 @@ def test_scaling_by_a_power_of_two_gives_the_same_tree(exponent: int, mesh: str)
     pos, idx = random_soup(3000, seed=13) if mesh == "soup" else CASES[mesh](True)
     pos = np.asarray(pos, np.float32)
     k = np.float32(2.0**exponent)
-    if not np.isfinite(pos * k).all():
+    with np.errstate(over="ignore"):  # the overflow is what this check looks for
+        finite = np.isfinite(pos * k).all()
+    if not finite:
         pytest.skip(f"{mesh} scaled by 2^{exponent} is not finite in float32")
     ref = build(pos, idx)
     got = build(pos * k, idx)
