@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from . import machine
@@ -87,8 +86,5 @@ def table(rows: list, vs: bool) -> str:
         drop = 100 * (1 - r["sah"] / r["sah_initial"])
         line += f" {mtris:.2f} | {r['sah_initial']:.2f} -> {r['sah']:.2f} (-{drop:.0f}%) |"
         lines.append(line)
-    lines.append(
-        f"\nthreads: {os.cpu_count()} cores, backend {rows[0][1]['backend'] if rows else '-'}; "
-        f"{machine.describe()}"
-    )
+    lines.append(f"\n{machine.describe()}, backend {rows[0][1]['backend'] if rows else '-'}")
     return "\n".join(lines)

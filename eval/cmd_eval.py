@@ -30,7 +30,6 @@ import dataclasses
 import json
 import math
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from . import machine
 from .mitsuba_build import mitsuba_triangle_scene
 
 BUILDERS = ["lbvh", "trbvh", "trbvh+split", "sweep", "embree-high", "embree-medium", "mitsuba"]
@@ -695,11 +695,7 @@ def evaluate(paths: list[str], out: Path, s: Settings, quiet: bool = False) -> d
         },
         "command": "trbvh eval " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["eval"] else None,
         "scenes_arg": list(paths),
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-        },
+        "machine": machine.record(),
         "scenes": [],
     }
     total = len(specs) * (len(s.builders) + len(s.render))

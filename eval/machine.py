@@ -1,10 +1,9 @@
-"""The machine a benchmark ran on, for the footer of its table.
+"""The machine a benchmark or an evaluation ran on: the footer of the benchmark tables
+and the ``machine`` record of ``trbvh eval``'s results.json.
 
-Ratios against Embree depend on the CPU as much as on our code: the same commit measured
-closest 0.65 / any hit 0.64 (geometric means) on a 2-core Intel Xeon VM and 0.48 / 0.43
-on a 2-core AMD EPYC (Zen 5) one (README traversal section), because Embree's packet
-kernels and our per-lane gathers scale differently between the two. So every benchmark
-table says which CPU produced it.
+Ratios against Embree depend on the CPU as much as on our code (the same commit, README
+traversal section: Intel Xeon VM against AMD EPYC VM), so every table says which CPU
+produced it.
 """
 
 from __future__ import annotations
@@ -26,6 +25,16 @@ def cpu_name(cpuinfo: Path = CPUINFO) -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def record() -> dict:
+    """The machine as results.json keeps it (``trbvh eval``)."""
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu_name(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+    }
 
 
 def describe() -> str:

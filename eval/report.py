@@ -196,6 +196,7 @@ def summary_md(results: dict) -> str:
         f"{st['res'][0]}x{st['res'][1]}, spp 1..{st['spp_max']}, reference {st['ref_spp']} spp "
         f"(Mitsuba `path`), {st['rays']} rays per traversal set; wall time "
         f"{_f(results.get('wall_s'), '.1f')} s on {results['machine']['cpus']} CPUs"
+        f"{' (' + results['machine']['cpu'] + ')' if 'cpu' in results['machine'] else ''}"
         f"{_cached(scenes)}.",
         "",
     ]

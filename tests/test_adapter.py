@@ -197,7 +197,7 @@ def test_bench_build_reports_first_and_best_builds(capsys):
     row = next(r for r in out.splitlines() if r.startswith("| terrain-spheres |"))
     best, first = (float(x) for x in row.strip("|").split("|")[2:4])
     assert 0 < best <= first
-    assert f"{machine.describe()}" in out  # the table says which CPU made it
+    assert machine.describe() in out  # the table says which CPU made it
 
 
 def test_machine_cpu_name(tmp_path):

@@ -79,6 +79,10 @@ def test_eval_writes_report(tiny_run: Path) -> None:
     summary = (out / "summary.md").read_text()
     assert "| cornell-box |" in summary and "Build ms" in summary
     res = json.loads((out / "results.json").read_text())
+    from trbvh.eval import machine
+
+    assert res["machine"] == machine.record()  # one source for the machine facts
+    assert f"CPUs ({machine.cpu_name()})" in summary
     (scene,) = res["scenes"]
     assert scene["name"] == "cornell-box" and scene["triangles"] > 0
     for b in ("lbvh", "trbvh", "sweep"):
