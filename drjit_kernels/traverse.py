@@ -92,12 +92,14 @@ STACK_SIZE = 128
 # freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
 # at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
 # queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's
-# order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``).
+# order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``);
+# qdecode: the 8-bit nodes' box test, "ray" (slabs in the ray's frame, one FMA a plane,
+# ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
     "child64": "1",
-    "quantised": "0",
+    "quantised": "auto",
     "persistent": "auto",
     "any_order": "leaves",
     "planes": "octant",
@@ -111,6 +113,7 @@ OPTS = {
     "freeze": "1",
     "chunk": "16",
     "step_order": "tri",
+    "qdecode": "ray",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -804,6 +807,48 @@ def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
     return _slab_tests(ray, tmax, w, plane)
 
 
+def _wide_boxes_qr(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
+    """``_wide_boxes_q`` with the slabs in the ray's frame (Ylitie et al. 2017): per
+    axis, ``t = q * a + b`` with ``a = 2^e / d`` and ``b = (origin - o) / d``, one FMA
+    per plane instead of decoding the plane and then subtracting and scaling. Near and
+    far planes are picked per axis on the 32-bit words of four bytes (``neg``), not per
+    plane. ``b`` carries the subtraction's rounding, which can be large next to a small
+    ``t`` (the ray's origin near a plane of a large node): each axis's near and far
+    offsets are moved apart by a bound on it (``_GAMMA3 * (|b| + |plane| / |d|)``), so
+    the test stays conservative; the FMA's own rounding is relative, as in the float
+    test, and ``BOX_FAR_SCALE`` covers it."""
+    rec = 2 + 6 * w // 8
+    h0 = dr.gather(T.UInt64, nq, rec * node, active)
+    h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
+    ox, oy = _split64(T, h0)
+    org = (ox, oy, dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF)))
+    bexp = T.UInt32(h1 >> 32)
+    words = []  # the planes' bytes as UInt32, four slots each
+    for i in range(6 * w // 8):
+        x = dr.gather(T.UInt64, nq, rec * node + 2 + i, active)
+        words += [T.UInt32(x & 0xFFFFFFFF), T.UInt32(x >> 32)]
+    per = w // 4  # UInt32 words per plane
+    tns, tfs = [ray.tmin] * w, [tmax] * w
+    for k in range(3):
+        s = dr.reinterpret_array(T.Float, ((bexp >> (8 * k)) & 0xFF) << 23)
+        a = s * ray.inv[k]
+        b = (org[k] - ray.o[k]) * ray.inv[k]
+        err = _GAMMA3 * (dr.abs(b) + dr.abs(ray.inv[k]) * dr.fma(s, 255.0, dr.abs(org[k])))
+        near = [dr.select(ray.neg[k], words[(k + 3) * per + i], words[k * per + i])
+                for i in range(per)]  # fmt: skip
+        far = [dr.select(ray.neg[k], words[k * per + i], words[(k + 3) * per + i])
+               for i in range(per)]  # fmt: skip
+        bn, bf = b - err, b + err
+        for j in range(w):
+            sh = 8 * (j % 4)
+            qn = T.Float((near[j // 4] >> sh) & 0xFF)
+            qf = T.Float((far[j // 4] >> sh) & 0xFF)
+            tns[j] = _smax(dr.fma(qn, a, bn), tns[j])  # NaN (0*inf) first: dropped
+            tfs[j] = _smin(dr.fma(qf, a, bf), tfs[j])
+    hits = [tn <= tf * BOX_FAR_SCALE for tn, tf in zip(tns, tfs, strict=True)]
+    return hits, tns
+
+
 def _wide_triangle(T: _Types, tri, ray: _Ray, ref, tmax, active):
     """Watertight test of reference ``ref`` from its five packed UInt64 (see ``wide``)."""
     return _tri_test(T, ray, _tri_words(T, tri, ref, active), tmax, active)
@@ -841,9 +886,11 @@ class _WideData:
         self.box, self.child = T.UInt64(wb.node_box), T.UInt32(wb.node_child)
         self.tri = T.UInt64(wb.tri)
         self.child64 = T.UInt64(wb.child64)
-        # "auto": the 8-bit nodes for persistent lanes only (incoherent rays, where the
-        # halved node fetch can outweigh the decoding; camera rays measured slower). Not
-        # the default: conference +25%, kitchen -10% (README lever table).
+        # "auto" (the default): the 8-bit nodes for persistent lanes only (incoherent
+        # rays, where the halved node fetch outweighs the decoding; camera rays, which
+        # take packets, measured slower). With the box test in the ray's frame it won on
+        # conference, kitchen and museum-composite's diffuse and random rays, kitchen's
+        # random rays level (README lever table).
         mode = OPTS["quantised"]
         use_q = wb.node_q is not None and (mode == "1" or (mode == "auto" and persistent))
         self.nq = T.UInt64(wb.node_q) if use_q else None
@@ -874,7 +921,9 @@ def _node_step(
     tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (T.UInt32(0), True) if root else (cur, inner)
-    if wd.nq is not None:
+    if wd.nq is not None and OPTS["qdecode"] == "ray":
+        hits, tns = _wide_boxes_qr(T, wd.nq, ray, node, t, w, fetch)
+    elif wd.nq is not None:
         hits, tns = _wide_boxes_q(T, wd.nq, ray, node, t, w, fetch)
     elif root:
         hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)

@@ -31,11 +31,11 @@ from trbvh.drjit_kernels.wide import WideBvh, collapse
 from .triangles import SceneTriangles, scene_triangles
 
 # The traversal the benchmark (``trbvh bench-trace``, issue 4) found fastest: binary BVHs
-# are collapsed to this width (0: trace the binary BVH). 8-bit quantised nodes for the
-# persistent lanes (``traverse.OPTS["quantised"] = "auto"``) won on some scenes and lost
-# on others (README lever table), so exact float boxes alone are kept.
+# are collapsed to this width (0: trace the binary BVH), with 8-bit quantised nodes beside
+# the float boxes: persistent lanes read them (``traverse.OPTS["quantised"] = "auto"``),
+# the other loops the float boxes (README lever table).
 DEFAULT_WIDTH = 4
-DEFAULT_QUANTISED = False
+DEFAULT_QUANTISED = True
 
 Builder = Callable[[Any, Any], Bvh]
 

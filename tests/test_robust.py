@@ -149,6 +149,21 @@ def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     _check_hits(pos, idx, wide_collapse(bvh, 4), 300, seed=6)
 
 
+@pytest.mark.parametrize("exponent", [-100, 0, 100])
+@pytest.mark.parametrize(
+    "case", ["random_soup", "offset_1e6", "zero_area_mixed", "flat", "needles", "teapot_in_stadium"]
+)
+def test_persistent_lanes_on_8bit_nodes_hit_like_brute_force(case, exponent, monkeypatch):
+    """Persistent lanes read the 8-bit nodes by default (``quantised`` "auto"), whose box
+    test runs in the ray's frame (``traverse._wide_boxes_qr``): stiff soups, scaled to
+    2^-100 and 2^100, still hit as the float64 brute force does."""
+    pos, idx = CASES[case](True)
+    pos = (np.asarray(pos, np.float32) * np.float32(2.0**exponent)).astype(np.float32)
+    for key, val in (("persistent", "1"), ("quantised", "auto"), ("qdecode", "ray")):
+        monkeypatch.setitem(traverse.OPTS, key, val)
+    _check_hits(pos, idx, wide_collapse(build(pos, idx), 4, quantised=True), 300, seed=8)
+
+
 def test_small_details_of_a_large_scene_hit_like_brute_force() -> None:
     """A cluster of 2^-8-sized triangles beside triangles 2^34 away (extent ~1.7e10), rays
     from just outside the cluster: unscaled, the triangle test is exact for this scene,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 import pytest
 from drjit.llvm import Array3f, Bool, Float
@@ -110,6 +111,96 @@ def test_quantised_boxes_are_conservative(impl, w):
     deq_hi = o[:, None, :] + planes[:, 3:].transpose(0, 2, 1) * s[:, None, :]
     assert (deq_lo[valid] <= boxes[..., :3][valid]).all()
     assert (deq_hi[valid] >= boxes[..., 3:][valid]).all()
+
+
+def _ray_frame_case(rng, n: int, w: int) -> tuple:
+    """Nodes far from the origin, thin and flat, and rays that start on their planes, in
+    them, far away, along an axis or nearly: (boxes, valid, o, d, tmin, tmax)."""
+    scale = 10.0 ** rng.integers(-4, 7, (n, 1, 1))
+    lo = (rng.normal(0, 1, (n, w, 3)) + rng.normal(0, 30, (n, 1, 3))) * scale
+    ext = np.abs(rng.normal(0, 1, (n, w, 3))) * scale * 10.0 ** rng.integers(-6, 1, (n, w, 1))
+    ext[::5, :, 2] = 0  # flat boxes
+    boxes = np.concatenate([lo, lo + ext], 2).astype(np.float32)
+    valid = rng.uniform(size=(n, w)) < 0.85
+    valid[:, 0] = True
+    b64 = boxes.astype(np.float64)
+    target = b64[np.arange(n), rng.integers(0, w, n)]  # a point in or near some child
+    t = rng.uniform(-0.2, 1.2, (n, 3))
+    p = target[:, :3] + t * (target[:, 3:] - target[:, :3])
+    plane = rng.integers(0, 6, n)  # a quarter of the rays start on a child's plane
+    on = rng.uniform(size=n) < 0.25
+    p[on, plane[on] % 3] = target[on, plane[on]]
+    d = rng.normal(0, 1, (n, 3))
+    d[::7, 1:] = 0  # along x
+    d[1::7, 0] = 0  # parallel to a plane
+    d[2::7, 2] *= 1e-30  # nearly parallel: a huge reciprocal
+    back = rng.uniform(0, 1, (n, 1)) * scale[:, 0] * 60 * (rng.uniform(size=(n, 1)) < 0.5)
+    o = (p - back * d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    tmin = np.where(rng.uniform(size=n) < 0.3, rng.uniform(0, 1, n) * scale[:, 0, 0], 0.0)
+    tmax = np.where(rng.uniform(size=n) < 0.3, rng.uniform(0, 100, n) * scale[:, 0, 0], np.inf)
+    return boxes, valid, o, d.astype(np.float32), tmin.astype(np.float32), tmax.astype(np.float32)
+
+
+def _grazing_case(rng, n: int, w: int) -> tuple:
+    """Nodes whose planes quantise exactly (integers in [0, 254] times a power of two)
+    and rays that touch an edge of a child box (x = hi.x, y = lo.y at the same t) from
+    just before it, far from the node's origin: the slabs in the ray's frame cancel there
+    (``|b|`` ~ 254 next to ``t`` ~ 2^-m), and a test without the bound misses them."""
+    k = 2.0 ** rng.integers(-6, 7, (n, 1, 1))
+    lo = rng.integers(0, 200, (n, w, 3)).astype(np.float64)
+    hi = lo + rng.integers(1, 55, (n, w, 3))
+    lo[:, 0], hi[:, 0] = np.minimum(lo[:, 0], 0), np.maximum(hi[:, 0], 254)  # extent 254
+    boxes = (np.concatenate([lo, hi], 2) * k).astype(np.float32)
+    valid = np.ones((n, w), bool)
+    b64 = boxes.astype(np.float64)
+    slot = rng.integers(0, w, n)
+    box = b64[np.arange(n), slot]
+    step = 3.0 * 2.0 ** -rng.integers(6, 14, n) * k[:, 0, 0]  # exact: 3 * 2^-m
+    o = np.stack([box[:, 3] - step, box[:, 1] - step, (box[:, 2] + box[:, 5]) / 2], 1)
+    d = np.stack([np.full(n, 3.0), np.full(n, 3.0), rng.uniform(-1e-3, 1e-3, n)], 1)
+    z0 = np.zeros(n, np.float32)
+    return boxes, valid, o.astype(np.float32), d.astype(np.float32), z0, z0 + np.inf
+
+
+def _slabs_hit64(boxes, o, d, tmin, tmax) -> np.ndarray:
+    """(n, w): whether each ray meets each exact child box within [tmin, tmax], in
+    float64 (an axis-parallel ray inside a slab is not limited by it)."""
+    o64, d64 = o.astype(np.float64)[:, None], d.astype(np.float64)[:, None]
+    lo, hi = boxes[..., :3].astype(np.float64), boxes[..., 3:].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (lo - o64) / d64, (hi - o64) / d64
+    tn, tf = np.minimum(t0, t1), np.maximum(t0, t1)
+    inside = (o64 >= lo) & (o64 <= hi)
+    tn = np.where(d64 == 0, np.where(inside, -np.inf, np.inf), tn)
+    tf = np.where(d64 == 0, np.where(inside, np.inf, -np.inf), tf)
+    near = np.maximum(tn.max(2), tmin[:, None].astype(np.float64))
+    return near <= np.minimum(tf.min(2), tmax[:, None].astype(np.float64))
+
+
+@pytest.mark.parametrize("w", [4, 8])
+def test_ray_frame_box_test_is_conservative(w):
+    """The 8-bit nodes' box test in the ray's frame (``traverse._wide_boxes_qr``: one FMA
+    per plane, its cancellation bounded per axis) never misses an exact child box the
+    ray meets, on the stiff nodes and rays of ``_ray_frame_case`` and the grazing ones of
+    ``_grazing_case``; and it still culls (it misses most of the boxes the exact test
+    misses)."""
+    from drjit.llvm import UInt32, UInt64
+
+    rng = np.random.default_rng(11 + w)
+    parts = [_ray_frame_case(rng, 4000, w), _grazing_case(rng, 2000, w)]
+    boxes, valid, o, d, tmin, tmax = (np.concatenate(x) for x in zip(*parts, strict=True))
+    nq = wide.quantise_dr(boxes, valid, UInt64)
+    T = traverse._Types(Float)
+    T.UInt64 = UInt64
+    ray = traverse._Ray(T, [Float(o[:, k]) for k in range(3)],
+                        [Float(d[:, k]) for k in range(3)], Float(tmin))  # fmt: skip
+    node = dr.arange(UInt32, len(o))
+    hits, _ = traverse._wide_boxes_qr(T, nq, ray, node, Float(tmax), w, Bool(True))
+    got = np.stack([h.numpy() for h in hits], 1)
+    exact = _slabs_hit64(boxes, o, d, tmin, tmax) & valid
+    missed = np.argwhere(exact & ~got)
+    assert not len(missed), f"ray {missed[0][0]} misses slot {missed[0][1]}"
+    assert (got & ~exact & valid).sum() < 0.2 * (~exact & valid).sum()
 
 
 def _opts(monkeypatch, **levers) -> None:
