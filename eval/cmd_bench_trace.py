@@ -268,19 +268,35 @@ def gather_ns(repeat: int = 3) -> float:
     return 1e9 * best / (lanes * steps * 12)
 
 
+def node_words(width: int, loop: str) -> int:
+    """64-bit words a node visit of ``loop`` (a loop name of ``_loops``) reads: persistent
+    lanes read the 8-bit nodes where ``traverse.OPTS["quantised"]`` lets them (a 2-word
+    header and 6*width/8 words of planes), the others ``3 * width`` words of float planes
+    (each axis's near and far planes); all loops ``width / 2`` words of child references."""
+    from trbvh.drjit_kernels import traverse
+
+    q = traverse.OPTS["quantised"] == "1" or (
+        traverse.OPTS["quantised"] == "auto" and loop == "persistent"
+    )
+    return (2 + 6 * width // 8 if q and width % 4 == 0 else 3 * width) + width // 2
+
+
 def add_bounds(rows: list[dict], ns: float, width: int) -> None:
     """Add to each row the Mrays/s that the per-lane gathers alone would allow (``ns``
-    per lane gather, no arithmetic, no stack): a node visit of a ``width``-wide BVH reads
-    3*width 64-bit words of child planes (each axis's near and far planes) and width/2 of
-    child references, a triangle test 5 words. Where this bound is below half of
+    per lane gather, no arithmetic, no stack): a node visit reads ``node_words`` 64-bit
+    words (8-bit nodes on persistent lanes, float planes elsewhere; the counts are the
+    plain loop's on float boxes, which the 8-bit ones raise by a few per cent), a
+    triangle test 5 words. Where this bound is below half of
     Mitsuba's rays/s, the 0.5x target is out of reach for a traversal that fetches node
     data per lane, at these node and triangle counts."""
-    per_node, per_tri = 3 * width + width // 2, 5
+    per_tri = 5
     for r in rows:
         if "nodes" not in r:
             continue
-        g_c = r["nodes"] * per_node + r["tris"] * per_tri
-        g_a = r["any_nodes"] * per_node + r["any_tris"] * per_tri
+        loops = r.get("loop", "plain / plain").split(" / ")
+        per_c, per_a = (node_words(width, loop) for loop in loops)
+        g_c = r["nodes"] * per_c + r["tris"] * per_tri
+        g_a = r["any_nodes"] * per_a + r["any_tris"] * per_tri
         b_c, b_a = 1e3 / (g_c * ns), 1e3 / max(g_a * ns, 1e-9)
         r |= {"gather_ns": ns, "gathers_c": g_c, "gathers_a": g_a, "bound_c": b_c,
               "bound_a": b_a, "bound_ratio_c": b_c / r["mrays_mi_c"],

@@ -352,6 +352,24 @@ def test_adapter_packets_match_plain_loop(packets, monkeypatch):
     assert np.isfinite(want[0]).mean() > 0.5
 
 
+def test_gather_bound_counts_the_node_layout_each_loop_reads(monkeypatch):
+    """Persistent lanes read the 8-bit nodes under quantised "auto" (7 words per 4-wide
+    node), the other loops the float planes (14); "1" makes every loop read 8-bit ones."""
+    from trbvh.drjit_kernels import traverse
+    from trbvh.eval.cmd_bench_trace import add_bounds, node_words
+
+    assert [node_words(4, x) for x in ("persistent", "plain", "packets of 2")] == [7, 14, 14]
+    assert node_words(8, "persistent") == 12 and node_words(2, "persistent") == 7
+    row = {"nodes": 10.0, "tris": 4.0, "any_nodes": 5.0, "any_tris": 2.0, "mrays_mi_c": 1.0,
+           "mrays_mi_a": 1.0, "loop": "persistent / shared occluders"}  # fmt: skip
+    add_bounds([row], 0.25, 4)
+    assert row["gathers_c"] == 7 * 10 + 5 * 4 and row["gathers_a"] == 14 * 5 + 5 * 2
+    monkeypatch.setitem(traverse.OPTS, "quantised", "0")
+    assert node_words(4, "persistent") == 14
+    monkeypatch.setitem(traverse.OPTS, "quantised", "1")
+    assert node_words(4, "plain") == 7
+
+
 def test_bench_trace_cli_rows(capsys):
     args = ["bench-trace", "cornell-box", "--rays", "2000", "--repeat", "1", "--json"]
     assert cli.main(args) == 0
