@@ -126,13 +126,18 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
     inner = in_node & ((cur & LEAF_BIT) == 0)
     w = wd.w
     # Every ray of a packet has ray 0's direction signs (``_Packet``): one octant fetch.
-    planes = tv._octant_planes(T, wd.box, pk.rays[0].neg, cur, w, inner)
+    if wd.nq is not None:  # 8-bit nodes: the bytes decoded once, tested per ray
+        planes = tv._q_planes(T, wd.nq, pk.rays[0].neg, cur, w, inner)
+        tests = tv._q_tests
+    else:
+        planes = tv._octant_planes(T, wd.box, pk.rays[0].neg, cur, w, inner)
+        tests = tv._octant_tests
     kids = tv._wide_kids(T, wd, cur, inner)
     hits = [c != EMPTY for c in kids]
     seen = [dr.zeros(T.Bool, dr.width(cur)) for _ in range(w)]
     keys = [dr.full(T.Float, dr.inf, dr.width(cur)) for _ in range(w)]
     for r in range(pk.k):
-        h, tn = tv._octant_tests(pk.rays[r], ts[r], planes, w)
+        h, tn = tests(pk.rays[r], ts[r], planes, w)
         for j in range(w):
             hr = h[j] & live[r]
             seen[j] = seen[j] | hr

@@ -73,7 +73,8 @@ STACK_SIZE = 128
 # Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest found.
 # structure: "while_while" (Aila & Laine) or "combined" (one loop, node + triangle phase
 # per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes, "0",
-# "1" or "auto" (persistent lanes only; all need a WideBvh built with quantised=True);
+# "1" (every loop) or "auto" (persistent lanes only); trees without them (a WideBvh not
+# built with quantised=True, widths not a multiple of 4) read float boxes;
 # sort_rays: Morton-sort rays before tracing; persistent: "0" / "1" / "auto" (see
 # ``persistent.use_persistent``); any_order: child order of any-hit queries, "leaves"
 # (leaf children first, then nearest) or "near" (nearest first);
@@ -99,7 +100,7 @@ OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
     "child64": "1",
-    "quantised": "auto",
+    "quantised": "1",
     "persistent": "auto",
     "any_order": "leaves",
     "planes": "octant",
@@ -812,11 +813,14 @@ def _wide_boxes_qr(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
     axis, ``t = q * a + b`` with ``a = 2^e / d`` and ``b = (origin - o) / d``, one FMA
     per plane instead of decoding the plane and then subtracting and scaling. Near and
     far planes are picked per axis on the 32-bit words of four bytes (``neg``), not per
-    plane. ``b`` carries the subtraction's rounding, which can be large next to a small
-    ``t`` (the ray's origin near a plane of a large node): each axis's near and far
-    offsets are moved apart by a bound on it (``_GAMMA3 * (|b| + |plane| / |d|)``), so
-    the test stays conservative; the FMA's own rounding is relative, as in the float
-    test, and ``BOX_FAR_SCALE`` covers it."""
+    plane (``_q_planes``; ``_q_tests`` has the bound that keeps it conservative)."""
+    return _q_tests(ray, tmax, _q_planes(T, nq, ray.neg, node, w, active), w)
+
+
+def _q_planes(T: _Types, nq, neg: list, node, w: int, active) -> list:
+    """[(origin, scale, near q's, far q's) per axis] of 8-bit ``node`` for a ray with
+    direction signs ``neg``: the q's as Floats, one per slot (what rays of one packet
+    share, ``packets``)."""
     rec = 2 + 6 * w // 8
     h0 = dr.gather(T.UInt64, nq, rec * node, active)
     h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
@@ -827,24 +831,33 @@ def _wide_boxes_qr(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
     for i in range(6 * w // 8):
         x = dr.gather(T.UInt64, nq, rec * node + 2 + i, active)
         words += [T.UInt32(x & 0xFFFFFFFF), T.UInt32(x >> 32)]
-    per = w // 4  # UInt32 words per plane
-    tns, tfs = [ray.tmin] * w, [tmax] * w
+    per, out = w // 4, []  # UInt32 words per plane
     for k in range(3):
         s = dr.reinterpret_array(T.Float, ((bexp >> (8 * k)) & 0xFF) << 23)
+        lo, hi = words[k * per : (k + 1) * per], words[(k + 3) * per : (k + 4) * per]
+        near = [dr.select(neg[k], b, a) for a, b in zip(lo, hi, strict=True)]
+        far = [dr.select(neg[k], a, b) for a, b in zip(lo, hi, strict=True)]
+        qs = [[T.Float((x[j // 4] >> (8 * (j % 4))) & 0xFF) for j in range(w)] for x in (near, far)]
+        out.append((org[k], s, *qs))
+    return out
+
+
+def _q_tests(ray: _Ray, tmax, planes: list, w: int):
+    """(hit, tnear) of the ``w`` slots from ``_q_planes``. ``b`` carries the
+    subtraction's rounding, which can be large next to a small ``t`` (the ray's origin
+    near a plane of a large node): each axis's near and far offsets are moved apart by a
+    bound on it (``_GAMMA3 * (|b| + |plane| / |d|)``), so the test stays conservative;
+    the FMA's own rounding is relative, as in the float test, and ``BOX_FAR_SCALE``
+    covers it."""
+    tns, tfs = [ray.tmin] * w, [tmax] * w
+    for k, (org, s, qn, qf) in enumerate(planes):
         a = s * ray.inv[k]
-        b = (org[k] - ray.o[k]) * ray.inv[k]
-        err = _GAMMA3 * (dr.abs(b) + dr.abs(ray.inv[k]) * dr.fma(s, 255.0, dr.abs(org[k])))
-        near = [dr.select(ray.neg[k], words[(k + 3) * per + i], words[k * per + i])
-                for i in range(per)]  # fmt: skip
-        far = [dr.select(ray.neg[k], words[k * per + i], words[(k + 3) * per + i])
-               for i in range(per)]  # fmt: skip
+        b = (org - ray.o[k]) * ray.inv[k]
+        err = _GAMMA3 * (dr.abs(b) + dr.abs(ray.inv[k]) * dr.fma(s, 255.0, dr.abs(org)))
         bn, bf = b - err, b + err
         for j in range(w):
-            sh = 8 * (j % 4)
-            qn = T.Float((near[j // 4] >> sh) & 0xFF)
-            qf = T.Float((far[j // 4] >> sh) & 0xFF)
-            tns[j] = _smax(dr.fma(qn, a, bn), tns[j])  # NaN (0*inf) first: dropped
-            tfs[j] = _smin(dr.fma(qf, a, bf), tfs[j])
+            tns[j] = _smax(dr.fma(qn[j], a, bn), tns[j])  # NaN (0*inf) first: dropped
+            tfs[j] = _smin(dr.fma(qf[j], a, bf), tfs[j])
     hits = [tn <= tf * BOX_FAR_SCALE for tn, tf in zip(tns, tfs, strict=True)]
     return hits, tns
 
@@ -886,11 +899,10 @@ class _WideData:
         self.box, self.child = T.UInt64(wb.node_box), T.UInt32(wb.node_child)
         self.tri = T.UInt64(wb.tri)
         self.child64 = T.UInt64(wb.child64)
-        # "auto" (the default): the 8-bit nodes for persistent lanes only (incoherent
-        # rays, where the halved node fetch outweighs the decoding; camera rays, which
-        # take packets, measured slower). With the box test in the ray's frame it won on
-        # conference, kitchen and museum-composite's diffuse and random rays, kitchen's
-        # random rays level (README lever table).
+        # "1" (the default): every loop reads the 8-bit nodes where the tree has them;
+        # "auto": persistent lanes only. With the box test in the ray's frame (and in
+        # the packet loop, decoded once per lane) they won on every ray set measured,
+        # kitchen's random rays level (README lever table).
         mode = OPTS["quantised"]
         use_q = wb.node_q is not None and (mode == "1" or (mode == "auto" and persistent))
         self.nq = T.UInt64(wb.node_q) if use_q else None

@@ -284,9 +284,8 @@ def node_words(width: int, loop: str) -> int:
 def add_bounds(rows: list[dict], ns: float, width: int) -> None:
     """Add to each row the Mrays/s that the per-lane gathers alone would allow (``ns``
     per lane gather, no arithmetic, no stack): a node visit reads ``node_words`` 64-bit
-    words (8-bit nodes on persistent lanes, float planes elsewhere; the counts are the
-    plain loop's on float boxes, which the 8-bit ones raise by a few per cent), a
-    triangle test 5 words. Where this bound is below half of
+    words (8-bit nodes or float planes; the counts are the plain loop's, on the nodes it
+    reads under the same switch), a triangle test 5 words. Where this bound is below half of
     Mitsuba's rays/s, the 0.5x target is out of reach for a traversal that fetches node
     data per lane, at these node and triangle counts."""
     per_tri = 5

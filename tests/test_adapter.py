@@ -354,9 +354,13 @@ def test_adapter_packets_match_plain_loop(packets, monkeypatch):
 
 def test_gather_bound_counts_the_node_layout_each_loop_reads(monkeypatch):
     """Persistent lanes read the 8-bit nodes under quantised "auto" (7 words per 4-wide
-    node), the other loops the float planes (14); "1" makes every loop read 8-bit ones."""
+    node), the other loops the float planes (14); "1" (the default) makes every loop
+    read 8-bit ones."""
     from trbvh.drjit_kernels import traverse
     from trbvh.eval.cmd_bench_trace import add_bounds, node_words
+
+    assert node_words(4, "plain") == 7  # the default
+    monkeypatch.setitem(traverse.OPTS, "quantised", "auto")
 
     assert [node_words(4, x) for x in ("persistent", "plain", "packets of 2")] == [7, 14, 14]
     assert node_words(8, "persistent") == 12 and node_words(2, "persistent") == 7
@@ -366,8 +370,6 @@ def test_gather_bound_counts_the_node_layout_each_loop_reads(monkeypatch):
     assert row["gathers_c"] == 7 * 10 + 5 * 4 and row["gathers_a"] == 14 * 5 + 5 * 2
     monkeypatch.setitem(traverse.OPTS, "quantised", "0")
     assert node_words(4, "persistent") == 14
-    monkeypatch.setitem(traverse.OPTS, "quantised", "1")
-    assert node_words(4, "plain") == 7
 
 
 def test_bench_trace_cli_rows(capsys):
@@ -381,8 +383,8 @@ def test_bench_trace_cli_rows(capsys):
         assert r["loop"] == "plain / plain"  # a 36-triangle tree: the plain loops
         # any hit stops at its first hit: on average less work than the closest hit
         assert 0 < r["any_nodes"] <= r["nodes"] and r["any_tris"] <= r["tris"]
-        # the gather bound: 14 words per 4-wide node visit, 5 per triangle test
-        assert r["gathers_c"] == pytest.approx(14 * r["nodes"] + 5 * r["tris"])
+        # the gather bound: 7 words per 8-bit 4-wide node visit, 5 per triangle test
+        assert r["gathers_c"] == pytest.approx(7 * r["nodes"] + 5 * r["tris"])
         assert r["bound_c"] == pytest.approx(1e3 / (r["gathers_c"] * r["gather_ns"]))
         assert r["bound_ratio_a"] == pytest.approx(r["bound_a"] / r["mrays_mi_a"])
     from trbvh.eval.cmd_bench_trace import bound_table, table

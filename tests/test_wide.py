@@ -469,27 +469,29 @@ def _camera_rays(n: int, coherent: bool = True) -> np.ndarray:
     return np.concatenate(cols, 1).astype(np.float32)
 
 
+@pytest.mark.parametrize("q", [False, True], ids=["float", "8bit"])
 @pytest.mark.parametrize("k", [2, 3, 4])
 @pytest.mark.parametrize("n_rays", [1, 37, 3001])
-def test_packets_match_the_per_ray_loop(k, n_rays, monkeypatch):
+def test_packets_match_the_per_ray_loop(k, n_rays, q, monkeypatch):
     """``k`` rays per lane (``packets.trace_packets``) give every ray the closest hit and
-    occlusion of the per-ray loop: camera-like rays (coherent, with packets whose rays'
-    direction signs differ, traced apart) and random ones, invalid and inactive lanes,
-    ray counts that do not fill the last packet."""
+    occlusion of the per-ray loop on float boxes: camera-like rays (coherent, with
+    packets whose rays' direction signs differ, traced apart) and random ones, invalid
+    and inactive lanes, ray counts that do not fill the last packet; with the packets
+    on float boxes or on 8-bit nodes (``q``: decoded once per lane, tested per ray)."""
     from trbvh.drjit_kernels import packets
     from trbvh.drjit_kernels.build import build
 
     rng = np.random.default_rng(60 + k + n_rays)
     pos, idx = soup(rng, 900)
-    wb = wide.collapse(build(pos, idx), 4)
+    wb = wide.collapse(build(pos, idx), 4, quantised=q)
     cam = _camera_rays(n_rays)
     cam[::5, 7] = rng.uniform(1.0, 4.0, len(cam[::5]))
     rays, active = _persistent_case(rng, n_rays)
     hits = []
     for case in (cam, rays):
-        _opts(monkeypatch, persistent="0", packets="0")
+        _opts(monkeypatch, persistent="0", packets="0", quantised="0")
         want = [*_query(wb, case, active, False), _query(wb, case, active, True)]
-        _opts(monkeypatch, packets=str(k))
+        _opts(monkeypatch, packets=str(k), quantised="1")
         assert packets.use_packets(wb, [Float(case[:, 3])], False, False) == k
         got = [*_query(wb, case, active, False), _query(wb, case, active, True)]
         (t0, p0, u0, v0, ok0, occ0), (t1, p1, u1, v1, ok1, occ1) = want, got
