@@ -95,7 +95,8 @@ STACK_SIZE = 128
 # queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's
 # order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``);
 # qdecode: the 8-bit nodes' box test, "ray" (slabs in the ray's frame, one FMA a plane,
-# ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``).
+# ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``;
+# plain and persistent loops: the packet loop always works in the rays' frames).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
