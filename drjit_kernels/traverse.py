@@ -789,17 +789,23 @@ def _octant_tests(ray: _Ray, tmax, planes: list, w: int):
     return hits, tns
 
 
-def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
-    """``_wide_boxes`` on a quantised node (``wide.quantise``): 2 + 6w/8 gathers."""
+def _q_record(T: _Types, nq, node, w: int, active) -> tuple:
+    """The words of 8-bit ``node`` (``wide.quantise_dr``): (origin xyz, per-axis scale
+    ``2^e``, the plane words as UInt64); 2 + 6w/8 gathers."""
     rec = 2 + 6 * w // 8
     h0 = dr.gather(T.UInt64, nq, rec * node, active)
     h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
     ox, oy = _split64(T, h0)
-    oz = dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF))
+    org = (ox, oy, dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF)))
     bexp = T.UInt32(h1 >> 32)
-    org = (ox, oy, oz)
     scale = [dr.reinterpret_array(T.Float, ((bexp >> (8 * k)) & 0xFF) << 23) for k in range(3)]
     words = [dr.gather(T.UInt64, nq, rec * node + 2 + i, active) for i in range(6 * w // 8)]
+    return org, scale, words
+
+
+def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
+    """``_wide_boxes`` on a quantised node: each plane decoded, then the float test."""
+    org, scale, words = _q_record(T, nq, node, w, active)
 
     def plane(p, j):
         b = p * w + j
@@ -822,24 +828,17 @@ def _q_planes(T: _Types, nq, neg: list, node, w: int, active) -> list:
     """[(origin, scale, near q's, far q's) per axis] of 8-bit ``node`` for a ray with
     direction signs ``neg``: the q's as Floats, one per slot (what rays of one packet
     share, ``packets``)."""
-    rec = 2 + 6 * w // 8
-    h0 = dr.gather(T.UInt64, nq, rec * node, active)
-    h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
-    ox, oy = _split64(T, h0)
-    org = (ox, oy, dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF)))
-    bexp = T.UInt32(h1 >> 32)
+    org, scale, pairs = _q_record(T, nq, node, w, active)
     words = []  # the planes' bytes as UInt32, four slots each
-    for i in range(6 * w // 8):
-        x = dr.gather(T.UInt64, nq, rec * node + 2 + i, active)
+    for x in pairs:
         words += [T.UInt32(x & 0xFFFFFFFF), T.UInt32(x >> 32)]
     per, out = w // 4, []  # UInt32 words per plane
     for k in range(3):
-        s = dr.reinterpret_array(T.Float, ((bexp >> (8 * k)) & 0xFF) << 23)
         lo, hi = words[k * per : (k + 1) * per], words[(k + 3) * per : (k + 4) * per]
         near = [dr.select(neg[k], b, a) for a, b in zip(lo, hi, strict=True)]
         far = [dr.select(neg[k], a, b) for a, b in zip(lo, hi, strict=True)]
         qs = [[T.Float((x[j // 4] >> (8 * (j % 4))) & 0xFF) for j in range(w)] for x in (near, far)]
-        out.append((org[k], s, *qs))
+        out.append((org[k], scale[k], *qs))
     return out
 
 
@@ -904,13 +903,19 @@ class _WideData:
         # "auto": persistent lanes only. With the box test in the ray's frame (and in
         # the packet loop, decoded once per lane) they won on every ray set measured,
         # kitchen's random rays level (README lever table).
-        mode = OPTS["quantised"]
-        use_q = wb.node_q is not None and (mode == "1" or (mode == "auto" and persistent))
+        use_q = wb.node_q is not None and reads_8bit(persistent)
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
         self.any_hit = any_hit
         self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
         self.leaves = 2 if OPTS["leaves"] == "2" else 1  # per while-while round
+
+
+def reads_8bit(persistent: bool) -> bool:
+    """Whether a loop (persistent lanes or not) reads a tree's 8-bit nodes, where it has
+    them, under ``OPTS["quantised"]``: "1" every loop, "auto" persistent lanes only."""
+    mode = OPTS["quantised"]
+    return mode == "1" or (mode == "auto" and persistent)
 
 
 def _wide_types(wb, o) -> _Types:

@@ -269,15 +269,13 @@ def gather_ns(repeat: int = 3) -> float:
 
 
 def node_words(width: int, loop: str) -> int:
-    """64-bit words a node visit of ``loop`` (a loop name of ``_loops``) reads: persistent
-    lanes read the 8-bit nodes where ``traverse.OPTS["quantised"]`` lets them (a 2-word
-    header and 6*width/8 words of planes), the others ``3 * width`` words of float planes
-    (each axis's near and far planes); all loops ``width / 2`` words of child references."""
+    """64-bit words a node visit of ``loop`` (a loop name of ``_loops``) reads: 8-bit
+    nodes where the loop reads them (``traverse.reads_8bit``; a 2-word header and 6w/8
+    words of planes), else ``3 * width`` words of float planes (each axis's near and far
+    planes); all loops ``width / 2`` words of child references."""
     from trbvh.drjit_kernels import traverse
 
-    q = traverse.OPTS["quantised"] == "1" or (
-        traverse.OPTS["quantised"] == "auto" and loop == "persistent"
-    )
+    q = traverse.reads_8bit(loop == "persistent")
     return (2 + 6 * width // 8 if q and width % 4 == 0 else 3 * width) + width // 2
 
 
