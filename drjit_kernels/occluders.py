@@ -95,6 +95,7 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
     traces a subset in full and returns its references."""
     T = tv._wide_types(wb, o)
+    coherent = False  # a forced stride (no ``check``): every level tests popular ones
     if check is None:
         sizes, rays = _levels(T, wb, (o, d, tmin, tmax, active), stride)
         ref, popular = trace(*rays(len(sizes) - 1)), None
@@ -106,7 +107,8 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     if len(sizes) == 1:  # the bottom level is every ray: all traced already
         return ref
     for level in range(len(sizes) - 2, -1, -1):
-        ref, ok = _level(T, wb, rays(level), ref, stride, popular)
+        tests = not (level == 0 and coherent and tv.OPTS["occ_popular"] == "upper")
+        ref, ok = _level(T, wb, rays(level), ref, stride, popular, tests)
         popular = None  # the sample's set serves the level above it only
     rest = dr.compress(ok & (ref == NONE))
     if dr.width(rest):
@@ -161,11 +163,18 @@ def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool) -> tuple:
     return (ref, popular) if popular is not None else (None, None)
 
 
-def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None) -> tuple:
+def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None,
+           popular_tests: bool = True) -> tuple:  # fmt: skip
     """(references, traceable lanes) of ``rays`` (o, d, tmin, tmax, active) whose every
     ``stride``-th ray is a leader with reference ``lref`` (NONE where undecided): the
-    followers test their two leaders' occluders and the popular ones (``popular``, or
-    ``_popular`` of ``lref``); NONE where none hits."""
+    followers test their two leaders' occluders, then, with ``popular_tests``, the
+    popular ones (``popular``, or ``_popular`` of ``lref``); NONE where none hits.
+
+    Why the popular ones can be left out: on the top level of camera rays (leaders 8
+    pixels apart) the rays the neighbours leave undecided pass by silhouettes, and the
+    popular ones decided 0.2% (conference) and 1.7% (kitchen) of the followers, while
+    every packet holding one such ray ran all ``POPULAR`` tests (one-off count; README
+    lever table for the times)."""
     n = dr.width(rays[:4])
     idx = dr.arange(T.UInt32, n)
     ray, t1, ok = _rays(T, wb, *rays)
@@ -173,7 +182,8 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None) 
     last = dr.width(lref) - 1
     nbrs = [dr.gather(T.UInt32, lref, j) for j in (own, dr.minimum(own + 1, last))]
     ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
-    _, ref = _test_popular(T, ray, t1, ok, ref, *(popular or _popular(T, wb, lref)))
+    if popular_tests:
+        _, ref = _test_popular(T, ray, t1, ok, ref, *(popular or _popular(T, wb, lref)))
     dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
     return ref, ok
 

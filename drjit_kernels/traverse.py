@@ -96,7 +96,9 @@ STACK_SIZE = 128
 # order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``);
 # qdecode: the 8-bit nodes' box test, "ray" (slabs in the ray's frame, one FMA a plane,
 # ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``;
-# plain and persistent loops: the packet loop always works in the rays' frames).
+# plain and persistent loops: the packet loop always works in the rays' frames);
+# occ_popular: where shared occluders test the popular ones, "upper" (every level but the
+# top one of coherent batches, ``occluders._level``) or "all".
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -116,6 +118,7 @@ OPTS = {
     "chunk": "16",
     "step_order": "tri",
     "qdecode": "ray",
+    "occ_popular": "upper",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)

@@ -179,3 +179,35 @@ def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
             wb, o, d, t0, t1, 8, True, trace, check=lambda c=coherence: c
         )
     assert out["wall"] is not None and out["away"] is None and out["soup"] is None
+
+
+@pytest.mark.parametrize("mode", ["upper", "all"])
+@pytest.mark.parametrize("coherence", [1.0, 0.0])
+def test_top_level_of_coherent_batches_skips_the_popular_tests(mode, coherence, monkeypatch):
+    """``occ_popular="upper"``: on a coherent batch the top level (every ray) tests its
+    neighbours' occluders only, and the rays they leave undecided are traced; incoherent
+    batches, and every batch under "all", test the popular ones there too. The answer is
+    the per-ray loop's either way."""
+    rng = np.random.default_rng(12)
+    wb = _wall_scene(rng, 3000)
+    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
+    monkeypatch.setattr(occluders, "MIN_RAYS", 512)  # two levels: 4096 rays, 512 leaders
+    rays = _camera_rays(4096)
+    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
+    o, d, t0, t1 = _args(rays)
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    widths = []
+    test_popular = occluders._test_popular
+
+    def counted(T, ray, t1, *rest):
+        widths.append(len(t1))
+        return test_popular(T, ray, t1, *rest)
+
+    monkeypatch.setattr(occluders, "_test_popular", counted)
+    _opts(monkeypatch, occ_popular=mode)
+    trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
+    assert ref is not None
+    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    assert (4096 in widths) == (mode == "all" or coherence < traverse.COHERENT)
+    assert 4096 // 8 in widths  # the leaders (the cost model's sample) test them always
