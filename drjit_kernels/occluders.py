@@ -12,7 +12,9 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
 2. every other ray tests the occluders of the two leaders around it (neighbours in the
    batch: neighbouring pixels for camera rays), then the ``POPULAR`` triangles that most
    leaders stopped at (walls, floors: the occluders of rays from all over the scene),
-   most popular first, in a loop that a packet leaves once its lanes are decided;
+   most popular first, in a loop that a packet leaves once its lanes are decided (not
+   on the top level of a coherent batch, whose leaders are its rays' near neighbours:
+   ``_level``);
 3. only the rays that no test hits, on any level, are traced in full, compacted, in one
    call: two traced loops per query, whatever the depth.
 
