@@ -794,8 +794,10 @@ def _octant_tests(ray: _Ray, tmax, planes: list, w: int):
 
 def _q_record(T: _Types, nq, node, w: int, active) -> tuple:
     """The words of 8-bit ``node`` (``wide.quantise_dr``): (origin xyz, per-axis scale
-    ``2^e``, the plane words as UInt64); 2 + 6w/8 gathers."""
-    rec = 2 + 6 * w // 8
+    ``2^e``, the plane words as UInt64); ``wide.q_words(w)`` gathers."""
+    from .wide import q_words
+
+    rec = q_words(w)
     h0 = dr.gather(T.UInt64, nq, rec * node, active)
     h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
     ox, oy = _split64(T, h0)

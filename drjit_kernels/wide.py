@@ -46,6 +46,18 @@ MAX_LEAF = 16
 MAX_REFS = (1 << COUNT_SHIFT) - 1
 
 
+def quantisable(width: int) -> bool:
+    """Whether ``width``-wide nodes have 8-bit records (``quantise_dr``): their planes'
+    bytes fill whole 32-bit words of four slots, which the traversal's box test reads."""
+    return width % 4 == 0
+
+
+def q_words(width: int) -> int:
+    """UInt64 words of one 8-bit record of a ``width``-wide node (``quantise_dr``): a
+    2-word header and ``6 * width / 8`` words of planes."""
+    return 2 + 6 * width // 8
+
+
 @dataclass
 class WideBvh:
     """A ``width``-ary BVH in the layout of this module's docstring."""
@@ -89,6 +101,8 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     """The ``width``-ary BVH of binary ``bvh`` (greedy largest-area collapse, see above)."""
     if width < 2 or width % 2 or width > 16:
         raise ValueError(f"width must be an even number in 2..16, got {width}")
+    if quantised and not quantisable(width):
+        raise ValueError(f"8-bit nodes need a width that is a multiple of 4, got {width}")
     a = bvh.to_numpy()
     nb, nc = a["node_bounds"], a["node_child"]  # (I, 2, 6), (I, 2)
     lfirst, lcount = a["leaf_first"].astype(np.int64), a["leaf_count"].astype(np.int64)

@@ -114,9 +114,9 @@ def cached_bvh(key: str, triangles, width: int = 0):
 
         _BVH_CACHE[key, 0] = default_builder()(triangles.positions, triangles.indices)
     if (key, width) not in _BVH_CACHE:
-        from trbvh.drjit_kernels.wide import collapse
+        from trbvh.drjit_kernels.wide import collapse, quantisable
 
-        q = traverse_opts()["quantised"] != "0" and width % 4 == 0
+        q = traverse_opts()["quantised"] != "0" and quantisable(width)
         _BVH_CACHE[key, width] = collapse(_BVH_CACHE[key, 0], width, quantised=q)
     return _BVH_CACHE[key, width]
 
@@ -270,13 +270,13 @@ def gather_ns(repeat: int = 3) -> float:
 
 def node_words(width: int, loop: str) -> int:
     """64-bit words a node visit of ``loop`` (a loop name of ``_loops``) reads: 8-bit
-    nodes where the loop reads them (``traverse.reads_8bit``; a 2-word header and 6w/8
-    words of planes), else ``3 * width`` words of float planes (each axis's near and far
+    nodes where the loop reads them and the width has them (``traverse.reads_8bit``,
+    ``wide.q_words``), else ``3 * width`` words of float planes (each axis's near and far
     planes); all loops ``width / 2`` words of child references."""
-    from trbvh.drjit_kernels import traverse
+    from trbvh.drjit_kernels import traverse, wide
 
-    q = traverse.reads_8bit(loop == "persistent")
-    return (2 + 6 * width // 8 if q and width % 4 == 0 else 3 * width) + width // 2
+    q = traverse.reads_8bit(loop == "persistent") and wide.quantisable(width)
+    return (wide.q_words(width) if q else 3 * width) + width // 2
 
 
 def add_bounds(rows: list[dict], ns: float, width: int) -> None:

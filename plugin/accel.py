@@ -26,7 +26,7 @@ import drjit as dr  # safe: importing trbvh.plugin has already set up libLLVM
 import mitsuba as mi
 from trbvh.drjit_kernels import traverse
 from trbvh.drjit_kernels.layout import Bvh
-from trbvh.drjit_kernels.wide import WideBvh, collapse
+from trbvh.drjit_kernels.wide import WideBvh, collapse, quantisable
 
 from .triangles import SceneTriangles, scene_triangles
 
@@ -105,7 +105,7 @@ class TrbvhAccel:
             dr.eval(bvh.node_bounds, bvh.node_child, bvh.ref_verts)
             dr.sync_thread()
         if isinstance(bvh, Bvh) and width:
-            bvh = collapse(bvh, width, quantised=DEFAULT_QUANTISED and width % 4 == 0)
+            bvh = collapse(bvh, width, quantised=DEFAULT_QUANTISED and quantisable(width))
         self.build_time_s = time.perf_counter() - t0
         self.bvh = _as_mi(bvh) if bvh is not None else None
         if isinstance(self.bvh, Bvh):

@@ -20,6 +20,21 @@ def _refs(wb) -> np.ndarray:
     return np.asarray(wb.node_child, dtype=np.uint32).reshape(-1, wb.width)
 
 
+@pytest.mark.parametrize("width", [2, 4, 6, 8])
+def test_8bit_records_have_the_size_the_traversal_reads(width):
+    """``wide.q_words`` (what ``traverse._q_record`` and bench-trace's gather bound
+    count) is the size of each record ``collapse`` writes; widths without 8-bit records
+    (``wide.quantisable``) are refused by name instead of getting truncated ones."""
+    rng = np.random.default_rng(width)
+    bvh = median_split_bvh(*soup(rng, 300))
+    if not wide.quantisable(width):
+        with pytest.raises(ValueError, match=f"multiple of 4, got {width}"):
+            wide.collapse(bvh, width, quantised=True)
+        return
+    wb = wide.collapse(bvh, width, quantised=True)
+    assert len(np.asarray(wb.node_q)) == wb.num_nodes * wide.q_words(width)
+
+
 def test_collapse_structure():
     """Every leaf range appears once, child boxes contain their triangles, the stack
     bound covers every root-to-node path, quantised boxes contain the exact ones."""
