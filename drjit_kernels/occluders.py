@@ -14,7 +14,8 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
    leaders stopped at (walls, floors: the occluders of rays from all over the scene),
    most popular first, in a loop that a packet leaves once its lanes are decided (not
    on the top level of a coherent batch, whose leaders are its rays' near neighbours:
-   ``_level``);
+   ``_level``); the first four on every ray, the others on the rays still undecided,
+   compacted (``_popular_phases``: a packet ran as many tests as its slowest lane);
 3. only the rays that no test hits, on any level, are traced in full, compacted, in one
    call: two traced loops per query, whatever the depth.
 
@@ -37,6 +38,8 @@ and a loop over the popular ones.)
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import drjit as dr
 import numpy as np
@@ -110,7 +113,7 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
         return ref
     for level in range(len(sizes) - 2, -1, -1):
         tests = not (level == 0 and coherent and tv.OPTS["occ_popular"] == "upper")
-        ref, ok = _level(T, wb, rays(level), ref, stride, popular, tests)
+        ref, ok = _level(T, wb, rays(level), ref, stride, popular, tests, not coherent)
         popular = None  # the sample's set serves the level above it only
     rest = dr.compress(ok & (ref == NONE))
     if dr.width(rest):
@@ -165,12 +168,15 @@ def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool) -> tuple:
     return (ref, popular) if popular is not None else (None, None)
 
 
-def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None,
-           popular_tests: bool = True) -> tuple:  # fmt: skip
+def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None,
+           popular_tests: bool = True, phased: bool = True) -> tuple:  # fmt: skip
     """(references, traceable lanes) of ``rays`` (o, d, tmin, tmax, active) whose every
     ``stride``-th ray is a leader with reference ``lref`` (NONE where undecided): the
     followers test their two leaders' occluders, then, with ``popular_tests``, the
-    popular ones (``popular``, or ``_popular`` of ``lref``); NONE where none hits.
+    popular ones (``popular``, or ``_popular`` of ``lref``), in phases where ``phased``
+    (``_popular_phases``; the caller passes it for incoherent batches: on camera rays
+    the neighbours decide most, and the compaction cost conference 17-20 ms -> 19-24,
+    bench-levers); NONE where none hits.
 
     Why the popular ones can be left out: on the top level of camera rays (leaders 8
     pixels apart) the rays the neighbours leave undecided pass by silhouettes, and the
@@ -185,7 +191,9 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: tuple | None = None,
     nbrs = [dr.gather(T.UInt32, lref, j) for j in (own, dr.minimum(own + 1, last))]
     ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
     if popular_tests:
-        _, ref = _test_popular(T, ray, t1, ok, ref, *(popular or _popular(T, wb, lref)))
+        pop = popular or _popular(T, wb, lref)
+        follower = idx % stride != 0
+        ref = _popular_phases(T, wb, rays, (ray, t1, ok), ref, pop, follower, phased)
     dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
     return ref, ok
 
@@ -213,27 +221,61 @@ def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
     return ref
 
 
-def _test_popular(T, ray, t1, ok, ref, ptri, pref, count):
-    """(tests made, ``ref``) with the ``count`` popular triangles (``_popular``) tested,
-    most popular first, where ``ok`` and still NONE. A loop, so a packet stops once all
-    its lanes are decided."""
+def _popular_phases(T, wb, rays: tuple, traced: tuple, ref, pop: Popular, follower,
+                    phased: bool = True):  # fmt: skip
+    """``ref`` with the popular triangles ``pop`` tested (``_test_popular``) where still
+    NONE, in phases (``OPTS["occ_phases"]``: the ends of the phases' ranges of popular
+    ones; one phase unless ``phased``): the first on every ray (``traced``: ``_rays``
+    of ``rays``), each later one on the followers still undecided, compacted, so that a
+    packet runs the tests its lanes need, not the most any of them needs: on kitchen's
+    diffuse rays a packet ran 14.8 tests of the 16 where its rays needed 4.7 (one-off
+    count), and after the first four 38% of the rays are left undecided."""
+    ends = [int(x) for x in tv.OPTS["occ_phases"].split(":")] if phased else [POPULAR]
+    ray, t1, ok = traced
+    _, ref = _test_popular(T, ray, t1, ok, ref, pop, 0, ends[0])
+    for a, b in zip(ends, ends[1:], strict=False):
+        if a >= pop.n:  # no popular ones left to test
+            break
+        dr.eval(ref, ok)  # one kernel: the mask read apart would rerun ref's loops
+        rest = dr.compress(ok & (ref == NONE) & follower)
+        if not dr.width(rest):
+            break
+        sray, st1, sok = _rays(T, wb, *tv._gather_rays(rest, *rays))
+        none = dr.full(T.UInt32, NONE, dr.width(rest))
+        _, sref = _test_popular(T, sray, st1, sok, none, pop, a, b)
+        dr.scatter(ref, sref, rest, sref != NONE)
+    return ref
+
+
+def _test_popular(T, ray, t1, ok, ref, pop: Popular, start: int = 0, stop: int = POPULAR):
+    """(tests made, ``ref``) with the popular triangles ``pop`` ``start`` to ``stop``
+    (of those there are) tested, most popular first, where ``ok`` and still NONE. A
+    loop, so a packet stops once all its lanes are decided."""
+    end = dr.minimum(pop.count, stop)
 
     def cond(m, ref):
-        return ok & (ref == NONE) & (m < count)
+        return ok & (ref == NONE) & (m < end)
 
     def body(m, ref):
-        hit, *_ = tv._wide_triangle(T, ptri, ray, m, t1, cond(m, ref))
-        return m + 1, dr.select(hit, dr.gather(T.UInt32, pref, m), ref)
+        hit, *_ = tv._wide_triangle(T, pop.tri, ray, m, t1, cond(m, ref))
+        return m + 1, dr.select(hit, dr.gather(T.UInt32, pop.ref, m), ref)
 
-    m = dr.zeros(T.UInt32, dr.width(ref))
+    m = dr.full(T.UInt32, start, dr.width(ref))
     return dr.while_loop((m, ref), cond, body, label="trbvh_popular")
 
 
-def _popular(T, wb, lref):
-    """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at, most
-    popular first: (5 words each in the layout of ``wb.tri``, a reference of each, their
-    number as an opaque UInt32: a value, not a literal, so no count compiles a kernel
-    of its own)."""
+@dataclass(frozen=True)
+class Popular:
+    """The popular triangles (``_popular``), most popular first."""
+
+    tri: Any  # UInt64: 5 words each, in the layout of ``WideBvh.tri``
+    ref: Any  # UInt32: the reference of each
+    count: Any  # UInt32, opaque: a value, not a literal, so no count compiles a kernel
+    n: int  # the same count, on the host
+
+
+def _popular(T, wb, lref) -> Popular:
+    """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at."""
     # Counted by original triangle: the pieces of a pre-split triangle are references of
     # their own, each a small share of the triangle's rays (and one test covers them all).
     step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # np.unique of 125K refs: 2.2 ms
@@ -254,7 +296,7 @@ def _popular(T, wb, lref):
     ptri = dr.gather(T.UInt64, T.UInt64(wb.tri), 5 * pref + j % 5, pref != NONE)
     pref = dr.gather(T.UInt32, pref, dr.arange(T.UInt32, POPULAR) * 5)
     dr.eval(ptri, pref)
-    return ptri, pref, dr.opaque(T.UInt32, len(best))
+    return Popular(ptri, pref, dr.opaque(T.UInt32, len(best)), len(best))
 
 
 # The cost model of ``_worth_it``, in ns per ray (measured here: 2-core LLVM, 16 lanes).
@@ -296,7 +338,7 @@ def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coheren
         return None
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
-    tested, got = _test_popular(T, ray, t1, ok, none, *popular)
+    tested, got = _test_popular(T, ray, t1, ok, none, popular)
     w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
     decided = float((w & 1).mean())
     tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop

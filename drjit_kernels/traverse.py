@@ -98,7 +98,9 @@ STACK_SIZE = 128
 # ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``;
 # plain and persistent loops: the packet loop always works in the rays' frames);
 # occ_popular: where shared occluders test the popular ones, "upper" (every level but the
-# top one of coherent batches, ``occluders._level``) or "all".
+# top one of coherent batches, ``occluders._level``) or "all"; occ_phases: the ends of
+# the popular tests' phases, ":"-separated, each phase after the first on the rays still
+# undecided, compacted (``occluders._popular_phases``; "16": one phase).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -119,6 +121,7 @@ OPTS = {
     "step_order": "tri",
     "qdecode": "ray",
     "occ_popular": "upper",
+    "occ_phases": "4:16",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)

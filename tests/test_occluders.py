@@ -127,8 +127,9 @@ def test_popular_counts_a_split_triangle_once():
     o, d, t0, t1 = _args(_camera_rays(4096))
     refs = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0]
     T = traverse._wide_types(wb, o)
-    _, pref, count = occluders._popular(T, wb, refs)
-    tris = ref_tri[np.asarray(pref)[: int(count[0])]]
+    pop = occluders._popular(T, wb, refs)
+    assert int(pop.count[0]) == pop.n
+    tris = ref_tri[np.asarray(pop.ref)[: pop.n]]
     assert len(set(tris)) == len(tris) and {300, 301} <= set(tris)
 
 
@@ -211,3 +212,43 @@ def test_top_level_of_coherent_batches_skips_the_popular_tests(mode, coherence, 
     assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
     assert (4096 in widths) == (mode == "all" or coherence < traverse.COHERENT)
     assert 4096 // 8 in widths  # the leaders (the cost model's sample) test them always
+
+
+@pytest.mark.parametrize("coherence", [0.0, 1.0])
+@pytest.mark.parametrize("phases", ["16", "1:16", "1:2:16"])
+def test_later_popular_phases_test_the_undecided_only(phases, coherence, monkeypatch):
+    """``occ_phases``: on incoherent batches the first phase tests the first popular
+    ones on every ray, each later phase the rest on the followers still undecided,
+    compacted (fewer lanes than the level has); coherent batches test them in one phase.
+    The answer is the per-ray loop's whatever the phases."""
+    rng = np.random.default_rng(13)
+    wb = _wall_scene(rng, 3000)
+    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
+    monkeypatch.setattr(occluders, "MIN_RAYS", 512)  # two levels: 4096 rays, 512 leaders
+    rays = _camera_rays(4096)
+    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
+    o, d, t0, t1 = _args(rays)
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    calls = []  # (lanes, first popular one tested, popular ones there are)
+    test_popular = occluders._test_popular
+
+    def counted(T, ray, t1, ok, ref, pop, start=0, stop=occluders.POPULAR):
+        calls.append((len(t1), start, pop.n))
+        return test_popular(T, ray, t1, ok, ref, pop, start, stop)
+
+    monkeypatch.setattr(occluders, "_test_popular", counted)
+    _opts(monkeypatch, occ_phases=phases)
+    trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
+    assert ref is not None
+    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    if coherence >= traverse.COHERENT:
+        assert {start for _, start, _ in calls} == {0}
+        return
+    n = {k for *_, k in calls}
+    assert len(n) == 1 and n.pop() == 2  # the wall's two triangles
+    # Phases past the popular ones there are are skipped ("1:2:16": the one from 2).
+    ends = [0] + [int(x) for x in phases.split(":")[:-1]]
+    assert {start for _, start, _ in calls} == {e for e in ends if e < 2}
+    for lanes, start, _ in calls:  # later phases: compacted, within one level's width
+        assert (lanes in (4096, 512)) == (start == 0) and 0 < lanes <= 4096
