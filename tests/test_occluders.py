@@ -182,6 +182,34 @@ def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
     assert out["wall"] is not None and out["away"] is None and out["soup"] is None
 
 
+def _popular_calls(monkeypatch, seed: int, coherence: float, **opts) -> list:
+    """The shared-occluder answer on camera rays at a wall (two levels: 4096 rays, 512
+    leaders), checked against the per-ray loop's, under ``opts``; returns the
+    ``_test_popular`` calls as (lanes, first popular one tested, popular ones there are)."""
+    rng = np.random.default_rng(seed)
+    wb = _wall_scene(rng, 3000)
+    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
+    monkeypatch.setattr(occluders, "MIN_RAYS", 512)
+    rays = _camera_rays(4096)
+    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
+    o, d, t0, t1 = _args(rays)
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    calls = []
+    test_popular = occluders._test_popular
+
+    def counted(T, ray, t1, ok, ref, pop, start=0, stop=occluders.POPULAR):
+        calls.append((len(t1), start, pop.n))
+        return test_popular(T, ray, t1, ok, ref, pop, start, stop)
+
+    monkeypatch.setattr(occluders, "_test_popular", counted)
+    _opts(monkeypatch, **opts)
+    trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
+    assert ref is not None
+    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    return calls
+
+
 @pytest.mark.parametrize("mode", ["upper", "all"])
 @pytest.mark.parametrize("coherence", [1.0, 0.0])
 def test_top_level_of_coherent_batches_skips_the_popular_tests(mode, coherence, monkeypatch):
@@ -189,27 +217,8 @@ def test_top_level_of_coherent_batches_skips_the_popular_tests(mode, coherence, 
     neighbours' occluders only, and the rays they leave undecided are traced; incoherent
     batches, and every batch under "all", test the popular ones there too. The answer is
     the per-ray loop's either way."""
-    rng = np.random.default_rng(12)
-    wb = _wall_scene(rng, 3000)
-    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
-    monkeypatch.setattr(occluders, "MIN_RAYS", 512)  # two levels: 4096 rays, 512 leaders
-    rays = _camera_rays(4096)
-    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
-    o, d, t0, t1 = _args(rays)
-    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
-    widths = []
-    test_popular = occluders._test_popular
-
-    def counted(T, ray, t1, *rest):
-        widths.append(len(t1))
-        return test_popular(T, ray, t1, *rest)
-
-    monkeypatch.setattr(occluders, "_test_popular", counted)
-    _opts(monkeypatch, occ_popular=mode)
-    trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
-    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
-    assert ref is not None
-    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    calls = _popular_calls(monkeypatch, 12, coherence, occ_popular=mode)
+    widths = [lanes for lanes, *_ in calls]
     assert (4096 in widths) == (mode == "all" or coherence < traverse.COHERENT)
     assert 4096 // 8 in widths  # the leaders (the cost model's sample) test them always
 
@@ -221,27 +230,7 @@ def test_later_popular_phases_test_the_undecided_only(phases, coherence, monkeyp
     ones on every ray, each later phase the rest on the followers still undecided,
     compacted (fewer lanes than the level has); coherent batches test them in one phase.
     The answer is the per-ray loop's whatever the phases."""
-    rng = np.random.default_rng(13)
-    wb = _wall_scene(rng, 3000)
-    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
-    monkeypatch.setattr(occluders, "MIN_RAYS", 512)  # two levels: 4096 rays, 512 leaders
-    rays = _camera_rays(4096)
-    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
-    o, d, t0, t1 = _args(rays)
-    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
-    calls = []  # (lanes, first popular one tested, popular ones there are)
-    test_popular = occluders._test_popular
-
-    def counted(T, ray, t1, ok, ref, pop, start=0, stop=occluders.POPULAR):
-        calls.append((len(t1), start, pop.n))
-        return test_popular(T, ray, t1, ok, ref, pop, start, stop)
-
-    monkeypatch.setattr(occluders, "_test_popular", counted)
-    _opts(monkeypatch, occ_phases=phases)
-    trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
-    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
-    assert ref is not None
-    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    calls = _popular_calls(monkeypatch, 13, coherence, occ_phases=phases)
     if coherence >= traverse.COHERENT:
         assert {start for _, start, _ in calls} == {0}
         return
