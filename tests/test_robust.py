@@ -154,9 +154,9 @@ def test_huge_and_tiny_scenes_hit_like_brute_force(exponent: int) -> None:
     "case", ["random_soup", "offset_1e6", "zero_area_mixed", "flat", "needles", "teapot_in_stadium"]
 )
 def test_persistent_lanes_on_8bit_nodes_hit_like_brute_force(case, exponent, monkeypatch):
-    """Persistent lanes read the 8-bit nodes by default (``quantised`` "auto"), whose box
-    test runs in the ray's frame (``traverse._wide_boxes_qr``): stiff soups, scaled to
-    2^-100 and 2^100, still hit as the float64 brute force does."""
+    """Persistent lanes read the 8-bit nodes (under ``quantised`` "auto" as under the
+    default "1"), whose box test runs in the ray's frame (``traverse._wide_boxes_qr``):
+    stiff soups, scaled to 2^-100 and 2^100, still hit as the float64 brute force does."""
     pos, idx = CASES[case](True)
     pos = (np.asarray(pos, np.float32) * np.float32(2.0**exponent)).astype(np.float32)
     for key, val in (("persistent", "1"), ("quantised", "auto"), ("qdecode", "ray")):
