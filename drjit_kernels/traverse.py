@@ -585,18 +585,24 @@ def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
 
 
 def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True,
-                   hit_only=False):  # fmt: skip
+                   hit_only=False, coherence=None):  # fmt: skip
     """(ref, nodes, tris) of an any-hit query: the reference of a triangle hit (NONE where
     none is) and the counters (None without ``counters``); with ``hit_only``, whether
     there is one (a Bool) instead of its reference. ``occluders``: as in
     ``query_loop``; under "auto" the shared-occluder path runs its cost model first and
-    may decline (``occluders.occluded_refs``), and the query takes its usual loop."""
-    coherence = functools.cache(lambda: packet_coherence(d))
+    may decline (``occluders.occluded_refs``), and the query takes its usual loop.
+    ``coherence``: returns the rays' ``packet_coherence`` (read here where not given)."""
+    coherence = coherence or functools.cache(lambda: packet_coherence(d))
     loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
     if loop == "occluders":
 
         def trace(o, d, tmin, tmax, active):
-            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False)[0]
+            # A subset of the batch: the rays no shared occluder decided have the whole
+            # batch's coherence (conference, kitchen: 0.999 / 1.0 camera, 0.66 / 0.66
+            # and 0.67 / 0.67 diffuse, 0.37 / 0.34 and 0.37 / 0.28 random; one-off
+            # count), so its loop is chosen on the batch's figure, read once.
+            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False,
+                                  coherence=coherence)[0]  # fmt: skip
 
         check = coherence if OPTS["occluders"] == "auto" else None
         ref = _late("occluders").occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)

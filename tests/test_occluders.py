@@ -8,7 +8,7 @@ import pytest
 from drjit.llvm import Array3f, Bool, Float
 from test_traverse import random_rays, soup
 from test_wide import _camera_rays, _opts, _persistent_case
-from trbvh.drjit_kernels import occluders, traverse, wide
+from trbvh.drjit_kernels import occluders, persistent, traverse, wide
 from trbvh.drjit_kernels.build import build
 
 
@@ -241,3 +241,33 @@ def test_later_popular_phases_test_the_undecided_only(phases, coherence, monkeyp
     assert {start for _, start, _ in calls} == {e for e in ends if e < 2}
     for lanes, start, _ in calls:  # later phases: compacted, within one level's width
         assert (lanes in (4096, 512)) == (start == 0) and 0 < lanes <= 4096
+
+
+def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
+    """The rays no shared occluder decides are traced on the loop that the whole batch's
+    ``packet_coherence`` picks, read once per query (a second read on the subset was a
+    kernel and a read-back for the same class); the answer is the per-ray loop's."""
+    rng = np.random.default_rng(14)
+    wb = _wall_scene(rng, 3000)
+    monkeypatch.setattr(occluders, "MIN_NODES", 1)
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)  # the rule reads the coherence
+    monkeypatch.setattr(occluders, "MIN_RAYS", 512)
+    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
+    rays = _camera_rays(4096)
+    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
+    o, d, t0, t1 = _args(rays)
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    reads, traced = [], []
+    coherence, refs = traverse.packet_coherence, traverse._occluded_refs
+    monkeypatch.setattr(traverse, "packet_coherence", lambda d: reads.append(1) or coherence(d))
+
+    def counted(bvh, o, *args, **kwargs):
+        traced.append(len(o[0]))
+        return refs(bvh, o, *args, **kwargs)
+
+    monkeypatch.setattr(traverse, "_occluded_refs", counted)
+    ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
+    assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
+    # The batch, the cost model's sample, the undecided rays: one coherence read.
+    assert len(traced) == 3 and traced[0] == 4096 and 0 < traced[2] < 4096
+    assert len(reads) == 1
