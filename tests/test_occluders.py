@@ -182,18 +182,26 @@ def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
     assert out["wall"] is not None and out["away"] is None and out["soup"] is None
 
 
-def _popular_calls(monkeypatch, seed: int, coherence: float, **opts) -> list:
-    """The shared-occluder answer on camera rays at a wall (two levels: 4096 rays, 512
-    leaders), checked against the per-ray loop's, under ``opts``; returns the
-    ``_test_popular`` calls as (lanes, first popular one tested, popular ones there are)."""
+def _wall_case(monkeypatch, seed: int) -> tuple:
+    """(tree, rays, the per-ray loop's references) of camera rays at a wall, some short
+    of it, with the passes' fixed cost and minimum batch lowered for 4096 rays (two
+    levels: 4096 rays, 512 leaders)."""
     rng = np.random.default_rng(seed)
     wb = _wall_scene(rng, 3000)
     monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
     monkeypatch.setattr(occluders, "MIN_RAYS", 512)
     rays = _camera_rays(4096)
     rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
-    o, d, t0, t1 = _args(rays)
-    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    args = _args(rays)
+    want = traverse._occluded_refs(wb, *args, False, True, False)[0].numpy()
+    return wb, args, want
+
+
+def _popular_calls(monkeypatch, seed: int, coherence: float, **opts) -> list:
+    """The shared-occluder answer on ``_wall_case``, checked against the per-ray loop's,
+    under ``opts``; returns the ``_test_popular`` calls as (lanes, first popular one
+    tested, popular ones there are)."""
+    wb, (o, d, t0, t1), want = _wall_case(monkeypatch, seed)
     calls = []
     test_popular = occluders._test_popular
 
@@ -247,16 +255,9 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
     """The rays no shared occluder decides are traced on the loop that the whole batch's
     ``packet_coherence`` picks, read once per query (a second read on the subset was a
     kernel and a read-back for the same class); the answer is the per-ray loop's."""
-    rng = np.random.default_rng(14)
-    wb = _wall_scene(rng, 3000)
+    wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 14)
     monkeypatch.setattr(occluders, "MIN_NODES", 1)
     monkeypatch.setattr(persistent, "MIN_NODES", 1)  # the rule reads the coherence
-    monkeypatch.setattr(occluders, "MIN_RAYS", 512)
-    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
-    rays = _camera_rays(4096)
-    rays[::7, 7] = rng.uniform(0.5, 4.0, len(rays[::7]))  # some short of the wall
-    o, d, t0, t1 = _args(rays)
-    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
     reads, traced = [], []
     coherence, refs = traverse.packet_coherence, traverse._occluded_refs
     monkeypatch.setattr(traverse, "packet_coherence", lambda d: reads.append(1) or coherence(d))
