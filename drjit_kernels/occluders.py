@@ -29,10 +29,12 @@ occluders and 35-100% by 16 popular ones (one-off measurement, stride 8), two to
 eighteen triangle tests instead of a traversal. Where that does not pay (rays that are
 cheap to trace anyway, or that few shared occluders stop), a cost model on the bottom
 level, traced with counters (``_worth_it``), turns the passes down, and the rays are
-traced as usual; that sample (~2-4 ms here, mostly the tracing of its loop in Python) is
-then the whole overhead. (One loop over the neighbours' and the popular occluders, with
-a select for the candidate, measured 5-15% slower than the two unrolled neighbour tests
-and a loop over the popular ones.)
+traced as usual; that sample is then the whole overhead (camera rays, 15,625 of 1M:
+3.6-5.3 ms on conference, its replayed traversal kernel and the strided gather of its
+rays, kernel history; the loop is no longer traced in Python at every call). (One loop
+over the neighbours' and the popular occluders, with a select for the candidate,
+measured 5-15% slower than the two unrolled neighbour tests and a loop over the popular
+ones.)
 """
 
 from __future__ import annotations
