@@ -113,6 +113,7 @@ OPTS = {
     "root": "gather",
     "packets": "auto",
     "pop": "early",
+    "push": "branch",
     "persistent_step": "combined",
     "swap_every": "2",
     "occluders": "auto",
@@ -1007,8 +1008,7 @@ def _descend(
     nhit = dr.zeros(T.UInt32, dr.width(cur))
     for h in hits:
         nhit = dr.select(h, nhit + 1, nhit)
-    for j in range(1, w):
-        stack.write(kids[j], _slot(sp + nhit - 1 - j, wd.stack_size), inner & (nhit > j))
+    stack = _push(T, wd, stack, kids, sp, nhit, inner)
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
     if tops is None:
         popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
@@ -1033,6 +1033,33 @@ def _descend(
         popped = nxt
         sp = dr.select(leaf & (sp > 0), sp - 1, sp)
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
+
+
+def _push(T: _Types, wd: _WideData, stack, kids, sp, nhit, inner):
+    """Push the hit children 1..nhit-1 of lanes ``inner`` far to near (``kids`` sorted
+    nearest first); returns the stack.
+
+    Under ``OPTS["push"] = "branch"`` (the default) the writes sit in a symbolic ``if``
+    that a packet skips when none of its lanes pushes: each write is a 16-lane scatter
+    that costs its full price masked or not (5.7% of museum-composite's camera any-hit
+    kernel, a perf profile), and many visits push nothing (one hit child, or a leaf
+    reached). Kernel-history sums, two processes: camera rays closest hit kitchen
+    67.5 -> 59.7 and 70.1 -> 62.3 ms, museum-composite 62.1 -> 58.2; museum-composite
+    camera any hit 5.9 -> 5.4; incoherent rays level (README lever table)."""
+
+    def write(stack, sp, nhit, inner, *kids):
+        for j in range(1, wd.w):
+            stack.write(kids[j], _slot(sp + nhit - 1 - j, wd.stack_size), inner & (nhit > j))
+        return stack, sp, nhit, inner, *kids
+
+    if OPTS["push"] == "masked":
+        return write(stack, sp, nhit, inner, *kids)[0]
+
+    def skip(stack, sp, nhit, inner, *kids):
+        return stack, sp, nhit, inner, *kids
+
+    state = (stack, sp, nhit, inner, *kids)
+    return dr.if_stmt(state, inner & (nhit > 1), write, skip, label="trbvh_push")[0]
 
 
 def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):

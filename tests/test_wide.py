@@ -471,6 +471,34 @@ def test_early_pops_agree(w, leaves, monkeypatch):
         assert np.array_equal(a, b, equal_nan=True)
 
 
+@pytest.mark.parametrize("w", [4, 8])
+def test_branched_pushes_agree(w, monkeypatch):
+    """The stack pushes in a symbolic ``if`` that packets skip when no lane pushes
+    (``push=branch``) visit the same nodes in the same order as the masked writes of
+    every visit: same hits, same counters, through the plain loop and persistent lanes
+    on random rays, and on camera-like rays two per lane."""
+    from trbvh.drjit_kernels.build import build
+
+    rng = np.random.default_rng(70 + w)
+    pos, idx = soup(rng, 900)
+    wb = wide.collapse(build(pos, idx), w)
+    rays, active = _persistent_case(rng, 3000)
+    cam = _camera_rays(4096)
+    out = {}
+    for push in ("masked", "branch"):
+        _opts(monkeypatch, persistent="0", packets="0", push=push)
+        hit = trace(wb, rays, counters=True)
+        counts = [getattr(hit, f).numpy() for f in ("nodes", "boxes", "tris", "iters")]
+        out[push] = [hit.t.numpy(), _prims(hit), occluded(wb, rays), *counts]
+        _opts(monkeypatch, persistent="1")
+        out[push] += [*_query(wb, rays, active, False), _query(wb, rays, active, True)]
+        _opts(monkeypatch, persistent="0", packets="2")
+        out[push] += [*_query(wb, cam, np.ones(len(cam), bool), False)]
+    assert out["branch"][3].sum() > 0
+    for a, b in zip(out["masked"], out["branch"], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
 def _camera_rays(n: int, coherent: bool = True) -> np.ndarray:
     """Rays from one point through a grid of directions in scanline order (camera-like,
     so neighbours are coherent), a few with direction signs unlike their neighbours'."""
