@@ -85,8 +85,10 @@ STACK_SIZE = 128
 # literal address, ``_root_visit``; README lever table: not kept); packets: "0" / "K" /
 # "auto", K rays per lane (``packets.use_packets``); pop: "early" (the stack's top two
 # entries read before a node visit, so pops are selects) or "late" (read after the box
-# tests); persistent_step: the persistent loop's trip, "combined" (``_combined_step``)
-# or "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes
+# tests); push: "branch" (a visit's stack writes in a symbolic ``if`` that packets skip
+# when no lane pushes, ``_push``) or "masked" (written by every visit); persistent_step:
+# the persistent loop's trip, "combined" (``_combined_step``) or "rounds" (one
+# while-while round, ``_leaf_rounds``); swap_every: persistent lanes
 # whose ray is done take the next one every this many trips (a power of two);
 # occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
 # (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
@@ -1040,12 +1042,13 @@ def _push(T: _Types, wd: _WideData, stack, kids, sp, nhit, inner):
     nearest first); returns the stack.
 
     Under ``OPTS["push"] = "branch"`` (the default) the writes sit in a symbolic ``if``
-    that a packet skips when none of its lanes pushes: each write is a 16-lane scatter
-    that costs its full price masked or not (5.7% of museum-composite's camera any-hit
-    kernel, a perf profile), and many visits push nothing (one hit child, or a leaf
-    reached). Kernel-history sums, two processes: camera rays closest hit kitchen
-    67.5 -> 59.7 and 70.1 -> 62.3 ms, museum-composite 62.1 -> 58.2; museum-composite
-    camera any hit 5.9 -> 5.4; incoherent rays level (README lever table)."""
+    that a packet skips when none of its lanes pushes: each write is a 16-lane scatter,
+    which the masked form issues at every visit, with or without lanes to write (5.7% of
+    museum-composite's camera any-hit kernel after its three scatters, a perf profile),
+    and many visits push nothing (one hit child, or a leaf reached). Kernel-history
+    sums, two processes: camera rays closest hit kitchen 67.5 -> 59.7 and 70.1 -> 62.3
+    ms, museum-composite 62.1 -> 58.2; museum-composite camera any hit 5.9 -> 5.4;
+    incoherent rays level (README lever table)."""
 
     def write(stack, sp, nhit, inner, *kids):
         for j in range(1, wd.w):
