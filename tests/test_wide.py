@@ -445,58 +445,54 @@ def test_two_leaves_per_round_agree(w, monkeypatch):
         assert np.array_equal(a, b)
 
 
+def _visits(monkeypatch, w: int, seed: int, cam: bool = False, **levers) -> list:
+    """Hits and counters (iterations included) of the builder's ``w``-wide tree on the
+    plain loop, then hits and occlusion on persistent lanes, under ``levers``; with
+    ``cam``, also closest hits of camera-like rays two per lane. For switches that must
+    not change which nodes a ray visits, nor their order. The builder's trees, not the
+    median-split oracle's: in those no lane ever pops a leaf at a node whose children all
+    miss (the case that needs the stack's second entry)."""
+    from trbvh.drjit_kernels.build import build
+
+    rng = np.random.default_rng(seed)
+    pos, idx = soup(rng, 900)
+    wb = wide.collapse(build(pos, idx), w)
+    rays, active = _persistent_case(rng, 3000)
+    _opts(monkeypatch, persistent="0", packets="0", **levers)
+    hit = trace(wb, rays, counters=True)
+    counts = [getattr(hit, f).numpy() for f in ("nodes", "boxes", "tris", "iters")]
+    out = [hit.t.numpy(), _prims(hit), occluded(wb, rays), *counts]
+    _opts(monkeypatch, persistent="1")
+    out += [*_query(wb, rays, active, False), _query(wb, rays, active, True)]
+    if cam:
+        rays = _camera_rays(4096)
+        _opts(monkeypatch, persistent="0", packets="2")
+        out += [*_query(wb, rays, np.ones(len(rays), bool), False)]
+    assert out[3].sum() > 0 and out[5].sum() > 0  # nodes visited, triangles tested
+    return out
+
+
+def _agree(a: list, b: list) -> None:
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x, y, equal_nan=True)
+
+
 @pytest.mark.parametrize("w", [4, 8])
 @pytest.mark.parametrize("leaves", ["1", "2"])
 def test_early_pops_agree(w, leaves, monkeypatch):
     """Reading the stack's two top entries before a node visit (``pop=early``) visits the
-    same nodes in the same order as popping after the box tests: same hits, same counters
-    (iterations included), through the plain and the persistent loops. The builder's
-    trees, not the median-split oracle's: in those no lane ever pops a leaf at a node
-    whose children all miss, the case that needs the second entry."""
-    from trbvh.drjit_kernels.build import build
-
-    rng = np.random.default_rng(50 + w)
-    pos, idx = soup(rng, 900)
-    wb = wide.collapse(build(pos, idx), w)
-    rays, active = _persistent_case(rng, 3000)
-    out = {}
-    for pop in ("late", "early"):
-        _opts(monkeypatch, persistent="0", pop=pop, leaves=leaves)
-        hit = trace(wb, rays, counters=True)
-        counts = [getattr(hit, f).numpy() for f in ("nodes", "boxes", "tris", "iters")]
-        out[pop] = [hit.t.numpy(), _prims(hit), occluded(wb, rays), *counts]
-        _opts(monkeypatch, persistent="1")
-        out[pop] += [*_query(wb, rays, active, False), _query(wb, rays, active, True)]
-    for a, b in zip(out["late"], out["early"], strict=True):
-        assert np.array_equal(a, b, equal_nan=True)
+    same nodes in the same order as popping after the box tests (``_visits``)."""
+    late = _visits(monkeypatch, w, 50 + w, pop="late", leaves=leaves)
+    _agree(late, _visits(monkeypatch, w, 50 + w, pop="early", leaves=leaves))
 
 
 @pytest.mark.parametrize("w", [4, 8])
 def test_branched_pushes_agree(w, monkeypatch):
     """The stack pushes in a symbolic ``if`` that packets skip when no lane pushes
     (``push=branch``) visit the same nodes in the same order as the masked writes of
-    every visit: same hits, same counters, through the plain loop and persistent lanes
-    on random rays, and on camera-like rays two per lane."""
-    from trbvh.drjit_kernels.build import build
-
-    rng = np.random.default_rng(70 + w)
-    pos, idx = soup(rng, 900)
-    wb = wide.collapse(build(pos, idx), w)
-    rays, active = _persistent_case(rng, 3000)
-    cam = _camera_rays(4096)
-    out = {}
-    for push in ("masked", "branch"):
-        _opts(monkeypatch, persistent="0", packets="0", push=push)
-        hit = trace(wb, rays, counters=True)
-        counts = [getattr(hit, f).numpy() for f in ("nodes", "boxes", "tris", "iters")]
-        out[push] = [hit.t.numpy(), _prims(hit), occluded(wb, rays), *counts]
-        _opts(monkeypatch, persistent="1")
-        out[push] += [*_query(wb, rays, active, False), _query(wb, rays, active, True)]
-        _opts(monkeypatch, persistent="0", packets="2")
-        out[push] += [*_query(wb, cam, np.ones(len(cam), bool), False)]
-    assert out["branch"][3].sum() > 0
-    for a, b in zip(out["masked"], out["branch"], strict=True):
-        assert np.array_equal(a, b, equal_nan=True)
+    every visit (``_visits``), two rays per lane included."""
+    masked = _visits(monkeypatch, w, 70 + w, cam=True, push="masked")
+    _agree(masked, _visits(monkeypatch, w, 70 + w, cam=True, push="branch"))
 
 
 def _camera_rays(n: int, coherent: bool = True) -> np.ndarray:
