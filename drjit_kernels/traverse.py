@@ -1010,7 +1010,7 @@ def _descend(
     nhit = dr.zeros(T.UInt32, dr.width(cur))
     for h in hits:
         nhit = dr.select(h, nhit + 1, nhit)
-    stack = _push(T, wd, stack, kids, sp, nhit, inner)
+    stack = _push(wd, stack, kids, sp, nhit, inner)
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
     if tops is None:
         popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
@@ -1037,7 +1037,7 @@ def _descend(
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
 
 
-def _push(T: _Types, wd: _WideData, stack, kids, sp, nhit, inner):
+def _push(wd: _WideData, stack, kids, sp, nhit, inner):
     """Push the hit children 1..nhit-1 of lanes ``inner`` far to near (``kids`` sorted
     nearest first); returns the stack.
 
