@@ -1050,19 +1050,14 @@ def _push(wd: _WideData, stack, kids, sp, nhit, inner):
     ms, museum-composite 62.1 -> 58.2; museum-composite camera any hit 5.9 -> 5.4;
     incoherent rays level (README lever table)."""
 
-    def write(stack, sp, nhit, inner, *kids):
+    def write(stack):
         for j in range(1, wd.w):
             stack.write(kids[j], _slot(sp + nhit - 1 - j, wd.stack_size), inner & (nhit > j))
-        return stack, sp, nhit, inner, *kids
+        return (stack,)
 
     if OPTS["push"] == "masked":
-        return write(stack, sp, nhit, inner, *kids)[0]
-
-    def skip(stack, sp, nhit, inner, *kids):
-        return stack, sp, nhit, inner, *kids
-
-    state = (stack, sp, nhit, inner, *kids)
-    return dr.if_stmt(state, inner & (nhit > 1), write, skip, label="trbvh_push")[0]
+        return write(stack)[0]
+    return dr.if_stmt((stack,), inner & (nhit > 1), write, lambda s: (s,), label="trbvh_push")[0]
 
 
 def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):
