@@ -27,11 +27,13 @@ differ. What changes is the cost: on conference, kitchen and museum-composite's 
 diffuse and random rays, 18-100% of the followers are decided by the neighbours'
 occluders and 35-100% by 16 popular ones (one-off measurement, stride 8), two to
 eighteen triangle tests instead of a traversal. Where that does not pay (rays that are
-cheap to trace anyway, or that few shared occluders stop), a cost model on the bottom
-level, traced with counters (``_worth_it``), turns the passes down, and the rays are
-traced as usual; that sample is then the whole overhead (camera rays, 15,625 of 1M:
-3.6-5.3 ms on conference, its replayed traversal kernel and the strided gather of its
-rays, kernel history; the loop is no longer traced in Python at every call). (One loop
+cheap to trace anyway, or that few shared occluders stop), a cost model turns the
+passes down (``_sample``), and the rays are traced as usual: on a traversal's cost,
+counted on up to ``COST_SAMPLE`` rays of the bottom level (``_traversal_ns``), before
+the bottom level is traced; or on the bottom level's popular occluders replayed on it
+(``_worth_it``). Its overhead is then that of those steps (museum-composite camera
+rays, turned down on the count: 0.3 ms, against 1.0 when the whole bottom level, 15,625
+rays, was counted; one-off script). (One loop
 over the neighbours' and the popular occluders, with a select for the candidate,
 measured 5-15% slower than the two unrolled neighbour tests and a loop over the popular
 ones.)
@@ -55,7 +57,8 @@ NONE = tv.NONE
 STRIDE = {True: 8, False: 32}
 MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
 MIN_RAYS = 1 << 14  # "auto": fewer rays trace in full (the passes' fixed costs)
-MIN_SAMPLE = 256  # "auto": the bottom level (the cost model's sample) has this many rays
+MIN_SAMPLE = 256  # "auto": the bottom level (the cost model's sample) has at least this many rays
+COST_SAMPLE = 1024  # rays of the bottom level traced with counters, at most (_traversal_ns)
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
 POPULAR_SAMPLE = 1 << 14  # leaders whose occluders are counted for the popular set
 
@@ -92,12 +95,12 @@ def _has_leaders(n: int, stride: int) -> bool:
 def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, check=None):
     """Any hit of every ray through the leaders' occluders (module docstring): the
     leaf-order reference of a triangle each ray hits (NONE where none is), or None where
-    ``check`` is given and the cost model (``_worth_it``) expects the passes to cost more
+    ``check`` is given and the cost model (``_sample``) expects the passes to cost more
     than they save; the caller then traces every ray itself. ``check``: returns the
     batch's ``traverse.packet_coherence`` (the model's cost per traversal step).
 
-    Levels (``_levels``): the bottom one is traced in full (with counters under
-    ``check``: it is the cost model's sample), each level above tests its followers
+    Levels (``_levels``): the bottom one is traced in full (under ``check`` once the
+    cost model, ``_sample``, has not turned the passes down), each level above tests its followers
     against the level below (``_level``), and the rays no level decided, leaders
     included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
     traces a subset in full and returns its references."""
@@ -108,7 +111,8 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
         ref, popular = trace(*rays(len(sizes) - 1)), None
     else:
         coherent = check() >= tv.COHERENT
-        sizes, rays, ref, popular = _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent)
+        sizes, rays, ref, popular = _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent,
+                                            trace)  # fmt: skip
         if ref is None:
             return None
     if len(sizes) == 1:  # the bottom level is every ray: all traced already
@@ -128,23 +132,24 @@ def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     cost model says, for reports)."""
     T = tv._wide_types(wb, o)
     coherent = tv.packet_coherence(d) >= tv.COHERENT
-    return _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent)[2] is not None
+    trace = lambda o, d, t0, t1, act: tv._occluded_refs(wb, o, d, t0, t1, False, act, False)[0]  # noqa: E731
+    return _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent, trace)[2] is not None
 
 
-def _decide(T, wb, rays: tuple, stride: int, coherent: bool) -> tuple:
+def _decide(T, wb, rays: tuple, stride: int, coherent: bool, trace: Callable) -> tuple:
     """(the levels' sizes, level -> its rays, the bottom level's references and their
-    ``_popular`` set) of ``rays`` (o, d, tmin, tmax, active): the bottom level traced
-    with counters as the cost model's sample (``_sample``); references and set None
-    where the model turns the passes down."""
+    ``_popular`` set) of ``rays`` (o, d, tmin, tmax, active): the bottom level traced by
+    ``trace`` once the cost model's counted sample (``_sample``) has not turned the
+    passes down; references and set None where the model turns them down."""
     sizes, level = _levels(T, wb, rays, stride)
-    return (sizes, level, *_sample(T, wb, level(len(sizes) - 1), stride, sizes[0], coherent))
+    return sizes, level, *_sample(T, wb, sizes, level, stride, coherent, trace)
 
 
 def _levels(T, wb, rays: tuple, stride: int) -> tuple:
     """(the levels' ray counts, level -> its rays): level 0 is ``rays``, level ``l + 1``
     every ``stride``-th ray of level ``l``, while a level has leaders of its own
     (``_has_leaders``) and, under "auto", they would be at least ``MIN_SAMPLE`` rays
-    (the bottom level is the cost model's sample)."""
+    (the cost model samples the bottom level)."""
     sizes = [dr.width(rays[:4])]
     forced = tv.OPTS["occluders"] != "auto"
     while _has_leaders(sizes[-1], stride):
@@ -153,21 +158,56 @@ def _levels(T, wb, rays: tuple, stride: int) -> tuple:
             break
         sizes.append(nxt)
 
-    def level(j: int) -> tuple:
-        idx = dr.arange(T.UInt32, sizes[j]) * stride**j
-        return tv._gather_rays(idx, *rays) if j else rays
+    def level(j: int, every: int = 1) -> tuple:
+        """Level ``j``'s rays, or every ``every``-th of them."""
+        if j == 0 and every == 1:
+            return rays
+        idx = dr.arange(T.UInt32, -(-sizes[j] // every)) * (every * stride**j)
+        return tv._gather_rays(idx, *rays)
 
     return sizes, level
 
 
-def _sample(T, wb, bottom: tuple, stride: int, n: int, coherent: bool) -> tuple:
-    """(the bottom level's references, traced with counters, and their ``_popular``
-    set), or (None, None) where the cost model (``_worth_it``) turns the passes down for
-    the batch of ``n`` rays."""
-    bo, bd, b0, b1, bact = bottom
-    ref, nodes, tris = tv._occluded_refs(wb, bo, bd, b0, b1, True, bact, False)
-    popular = _worth_it(T, wb, bottom, ref, nodes, tris, stride, n, coherent)
+def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
+            trace: Callable) -> tuple:  # fmt: skip
+    """(the bottom level's references, traced by ``trace``, and their ``_popular`` set),
+    or (None, None) where the cost model turns the passes down for the batch (levels of
+    ``sizes`` rays, ``level`` as in ``_levels``): first on a traversal's cost alone
+    (``_traversal_ns``, from a counted sample of the bottom level), before the bottom
+    level is gathered or traced, then on the popular set's replay (``_worth_it``)."""
+    bottom = len(sizes) - 1
+    full = _traversal_ns(T, wb, level(bottom, -(-sizes[bottom] // COST_SAMPLE)), coherent)
+    if full is None or _fixed_ns(full, stride, sizes[0]) + 2 * TEST_NS >= GAIN * full:
+        return None, None  # not even if the first test decided every ray
+    rays = level(bottom)
+    ref = trace(*rays)
+    popular = _worth_it(T, wb, rays, ref, full, stride, sizes[0])
     return (ref, popular) if popular is not None else (None, None)
+
+
+def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
+    """A full traversal's cost per ray (ns), from ``rays`` traced with counters (None if
+    none of them can be traced). The cost model counts at most ``COST_SAMPLE`` rays of
+    the bottom level, not all of them: counters take the plain loop, and a kernel of at
+    most 16K lanes is one block, so one thread (camera rays on kitchen and conference:
+    15,625 of 1M, 1.3-2.3 ms, as much as the rest of the bottom level's cost; on
+    museum-composite, where the model turns the passes down, 14% of the query; kernel
+    history), while the bottom level itself takes its usual loop."""
+    _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
+    ok = _rays(T, wb, *rays)[2]
+    # Read back as one packed word per ray: the traceable lanes' counts.
+    word = T.UInt32(ok) | (dr.minimum(nodes, 0x7F) << 1) | (dr.minimum(tris, 0xFF) << 8)
+    w = np.asarray(word)
+    w = w[(w & 1) != 0]
+    if not len(w):
+        return None
+    return UNIT_NS[coherent] * float(NODE_TESTS * ((w >> 1) & 0x7F).mean() + (w >> 8).mean())
+
+
+def _fixed_ns(full: float, stride: int, n: int) -> float:
+    """The passes' cost per ray before any test: the leaders' traversals and the fixed
+    cost of the passes, spread over the batch of ``n`` rays."""
+    return full / stride + PASS_NS / n
 
 
 def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None,
@@ -301,7 +341,7 @@ def _popular(T, wb, lref) -> Popular:
     return Popular(ptri, pref, dr.opaque(T.UInt32, len(best)), len(best))
 
 
-# The cost model of ``_worth_it``, in ns per ray (measured here: 2-core LLVM, 16 lanes).
+# The cost model of ``_sample``, in ns per ray (measured here: 2-core LLVM, 16 lanes).
 # A full traversal costs UNIT_NS per triangle test and NODE_TESTS tests per node visit
 # (a 4-wide node visit is ~3x a triangle test's instructions); incoherent packets cost
 # about twice as much per step (divergence, cache misses: conference, kitchen,
@@ -318,31 +358,21 @@ PASS_NS = 8e6
 GAIN = 0.9  # take the passes where they promise at least a 10% saving
 
 
-def _worth_it(T, wb, rays: tuple, ref, nodes, tris, stride: int, n: int, coherent):
-    """The sample's ``_popular`` set where the passes should pay on a batch of ``n`` rays
-    (``coherent`` packets or not), else None; from its sample ``rays`` (the bottom level,
-    every ``stride**L``-th ray) traced in full with counters (``ref``, ``nodes``,
-    ``tris``): the cost of a traversal from the counters, the share the shared occluders
-    decide from the sample's popular ones tested on the sample. The neighbours'
-    occluders, which a sample of far-apart rays cannot replay, only add to that share."""
+def _worth_it(T, wb, rays: tuple, ref, full: float, stride: int, n: int):
+    """The sample's ``_popular`` set where the passes should pay on a batch of ``n`` rays,
+    else None; from its sample ``rays`` (the bottom level, every ``stride**L``-th ray)
+    and their references ``ref``, and a traversal's cost ``full`` (``_traversal_ns``):
+    the share the shared occluders decide from the sample's popular ones tested on the
+    sample. The neighbours' occluders, which a sample of far-apart rays cannot replay,
+    only add to that share."""
     ray, t1, ok = _rays(T, wb, *rays)
-    # Read back as one packed word per ray (outputs of one loop read apart would each
-    # rerun it): the traceable lanes' counts first.
-    word = T.UInt32(ok) | (dr.minimum(nodes, 0x7F) << 1) | (dr.minimum(tris, 0xFF) << 8)
-    dr.eval(ref, word)
-    w = np.asarray(word)
-    w = w[(w & 1) != 0]
-    if not len(w):
-        return None
-    full = UNIT_NS[coherent] * float(NODE_TESTS * ((w >> 1) & 0x7F).mean() + (w >> 8).mean())
-    fixed = full / stride + PASS_NS / n
-    if fixed + 2 * TEST_NS >= GAIN * full:  # not even if the first test decided every ray
-        return None
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
     tested, got = _test_popular(T, ray, t1, ok, none, popular)
     w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
+    if not len(w):
+        return None
     decided = float((w & 1).mean())
     tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
-    cached = fixed + TEST_NS * tests + (1 - decided) * RESIDUAL * full
+    cached = _fixed_ns(full, stride, n) + TEST_NS * tests + (1 - decided) * RESIDUAL * full
     return popular if cached < GAIN * full else None

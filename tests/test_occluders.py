@@ -154,32 +154,41 @@ def test_rule(monkeypatch):
 
 
 def test_cost_model_takes_the_wall_and_skips_open_sky(monkeypatch):
-    """Under "auto" the bottom level is traced with counters and the model decides:
-    deep rays that the wall occludes take the passes; rays that hit nothing (one root
-    visit each: turned down on their counts alone) and random rays in a soup without a
-    wall (each stopped by a triangle of its own: turned down on the replay) are traced
-    in full instead (``occluded_refs`` returns None)."""
+    """Under "auto" a sample of the bottom level is traced with counters and the model
+    decides: deep rays that the wall occludes take the passes; rays that hit nothing
+    (one root visit each) and random rays in a soup without a wall (each stopped by a
+    triangle of its own) are turned down on the replay and traced in full instead
+    (``occluded_refs`` returns None). With the passes' fixed cost spread over these
+    4096 rays, the root-visit rays are turned down on their counts alone, before the
+    bottom level (here every ray) is traced."""
     rng = np.random.default_rng(5)
     wall = _wall_scene(rng, 3000)
     pos, idx = soup(rng, 3000)
     bare = wide.collapse(build(pos, idx), 4)
-    monkeypatch.setattr(occluders, "PASS_NS", 0.0)  # a small batch: no fixed cost
     cam = _camera_rays(4096)
     away = cam.copy()
     away[:, 5] = -away[:, 5]
     away[:, 2] = -3.0
     rand = random_rays(rng, 4096)
     rand[:, :3] = rng.uniform(-0.5, 0.5, (4096, 3))  # inside the soup
-    out = {}
-    for name, wb, rays, coherence in (
-        ("wall", wall, cam, 1.0), ("away", wall, away, 1.0), ("soup", bare, rand, 0.0)
+    out, traced = {}, {}
+    for name, wb, rays, coherence, fixed in (
+        ("wall", wall, cam, 1.0, 0.0), ("away", wall, away, 1.0, 0.0),
+        ("soup", bare, rand, 0.0, 0.0), ("away, fixed cost", wall, away, 1.0, 8e6),
     ):  # fmt: skip
+        monkeypatch.setattr(occluders, "PASS_NS", fixed)  # 0: a small batch, no fixed cost
         o, d, t0, t1 = _args(rays)
-        trace = lambda *a, wb=wb: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
+        traced[name] = []
+
+        def trace(*a, wb=wb, name=name):
+            traced[name].append(len(a[3]))
+            return traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]
+
         out[name] = occluders.occluded_refs(
             wb, o, d, t0, t1, 8, True, trace, check=lambda c=coherence: c
         )
-    assert out["wall"] is not None and out["away"] is None and out["soup"] is None
+    assert out["wall"] is not None and out["away"] is out["soup"] is out["away, fixed cost"] is None
+    assert traced == {"wall": [4096], "away": [4096], "soup": [4096], "away, fixed cost": []}
 
 
 def _wall_case(monkeypatch, seed: int) -> tuple:
@@ -267,8 +276,10 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
         return refs(bvh, o, *args, **kwargs)
 
     monkeypatch.setattr(traverse, "_occluded_refs", counted)
+    monkeypatch.setattr(occluders, "COST_SAMPLE", 100)
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
-    # The batch, the cost model's sample, the undecided rays: one coherence read.
-    assert len(traced) == 3 and traced[0] == 4096 and 0 < traced[2] < 4096
+    # The batch, the cost model's counted sample (every 6th leader), the bottom level
+    # (512 leaders), the undecided rays: one coherence read.
+    assert len(traced) == 4 and traced[:3] == [4096, 86, 512] and 0 < traced[3] < 4096
     assert len(reads) == 1
