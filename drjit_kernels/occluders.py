@@ -188,11 +188,11 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
 def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
     """A full traversal's cost per ray (ns), from ``rays`` traced with counters (None if
     none of them can be traced). The cost model counts at most ``COST_SAMPLE`` rays of
-    the bottom level, not all of them: counters take the plain loop, and a kernel of at
-    most 16K lanes is one block, so one thread (camera rays on kitchen and conference:
-    15,625 of 1M, 1.3-2.3 ms, as much as the rest of the bottom level's cost; on
-    museum-composite, where the model turns the passes down, 14% of the query; kernel
-    history), while the bottom level itself takes its usual loop."""
+    the bottom level, not all of them: counted, the whole bottom level took the plain
+    loop on rays ``stride**L`` apart (camera rays on kitchen and conference: 15,625 of
+    1M, 1.3-2.3 ms of kernels), and on museum-composite's camera rays, which the model
+    turns down on the count, the decision was 14% of the query (kernel history). The
+    bottom level itself is traced only once the count has not turned the passes down."""
     _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
     ok = _rays(T, wb, *rays)[2]
     # Read back as one packed word per ray: the traceable lanes' counts.
