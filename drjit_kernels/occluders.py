@@ -57,7 +57,7 @@ NONE = tv.NONE
 STRIDE = {True: 8, False: 32}
 MIN_NODES = 4096  # smaller trees: a traversal costs about what the tests cost
 MIN_RAYS = 1 << 14  # "auto": fewer rays trace in full (the passes' fixed costs)
-MIN_SAMPLE = 256  # "auto": the bottom level (the cost model's sample) has at least this many rays
+MIN_SAMPLE = 256  # "auto": the bottom level (the cost model samples it) has at least this many rays
 COST_SAMPLE = 1024  # rays of the bottom level traced with counters, at most (_traversal_ns)
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
 POPULAR_SAMPLE = 1 << 14  # leaders whose occluders are counted for the popular set
@@ -100,9 +100,9 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
     batch's ``traverse.packet_coherence`` (the model's cost per traversal step).
 
     Levels (``_levels``): the bottom one is traced in full (under ``check`` once the
-    cost model, ``_sample``, has not turned the passes down), each level above tests its followers
-    against the level below (``_level``), and the rays no level decided, leaders
-    included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
+    cost model, ``_sample``, has not turned the passes down), each level above tests
+    its followers against the level below (``_level``), and the rays no level decided,
+    leaders included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
     traces a subset in full and returns its references."""
     T = tv._wide_types(wb, o)
     coherent = False  # a forced stride (no ``check``): every level tests popular ones
@@ -369,9 +369,8 @@ def _worth_it(T, wb, rays: tuple, ref, full: float, stride: int, n: int):
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
     tested, got = _test_popular(T, ray, t1, ok, none, popular)
+    # ``_traversal_ns`` found traceable rays among a subset of these: ``w`` is not empty.
     w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
-    if not len(w):
-        return None
     decided = float((w & 1).mean())
     tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
     cached = _fixed_ns(full, stride, n) + TEST_NS * tests + (1 - decided) * RESIDUAL * full
