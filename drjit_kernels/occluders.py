@@ -132,7 +132,7 @@ def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     cost model says, for reports)."""
     T = tv._wide_types(wb, o)
     coherent = tv.packet_coherence(d) >= tv.COHERENT
-    trace = lambda o, d, t0, t1, act: tv._occluded_refs(wb, o, d, t0, t1, False, act, False)[0]  # noqa: E731
+    trace = lambda o, d, t0, t1, act, *_: tv._occluded_refs(wb, o, d, t0, t1, False, act, False)[0]  # noqa: E731
     return _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent, trace)[2] is not None
 
 
@@ -180,7 +180,7 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
     if full is None or _fixed_ns(full, stride, sizes[0]) + 2 * TEST_NS >= GAIN * full:
         return None, None  # not even if the first test decided every ray
     rays = level(bottom)
-    ref = trace(*rays)
+    ref = trace(*rays, True)  # far apart in the batch: traced as incoherent rays
     popular = _worth_it(T, wb, rays, ref, full, stride, sizes[0])
     return (ref, popular) if popular is not None else (None, None)
 

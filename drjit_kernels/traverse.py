@@ -102,7 +102,9 @@ STACK_SIZE = 128
 # occ_popular: where shared occluders test the popular ones, "upper" (every level but the
 # top one of coherent batches, ``occluders._level``) or "all"; occ_phases: the ends of
 # the popular tests' phases, ":"-separated, each phase after the first on the rays still
-# undecided, compacted (``occluders._popular_phases``; "16": one phase).
+# undecided, compacted (``occluders._popular_phases``; "16": one phase); occ_bottom: the
+# loop of the shared occluders' bottom level (leaders ``stride**L`` rays apart),
+# "spread" (the one for incoherent rays) or "batch" (the one the batch's coherence picks).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -125,6 +127,7 @@ OPTS = {
     "qdecode": "ray",
     "occ_popular": "upper",
     "occ_phases": "4:16",
+    "occ_bottom": "spread",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -599,13 +602,17 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
     loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
     if loop == "occluders":
 
-        def trace(o, d, tmin, tmax, active):
+        def trace(o, d, tmin, tmax, active, spread=False):
             # A subset of the batch: the rays no shared occluder decided have the whole
             # batch's coherence (conference, kitchen: 0.999 / 1.0 camera, 0.66 / 0.66
             # and 0.67 / 0.67 diffuse, 0.37 / 0.34 and 0.37 / 0.28 random; one-off
-            # count), so its loop is chosen on the batch's figure, read once.
-            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False,
-                                  coherence=coherence)[0]  # fmt: skip
+            # count), so its loop is chosen on the batch's figure, read once. ``spread``:
+            # rays far apart in the batch (the bottom level of leaders), incoherent
+            # whatever the batch (``OPTS["occ_bottom"]``).
+            c = coherence
+            if spread and OPTS["occ_bottom"] == "spread":
+                c = lambda: 0.0  # noqa: E731
+            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False, coherence=c)[0]
 
         check = coherence if OPTS["occluders"] == "auto" else None
         ref = _late("occluders").occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)

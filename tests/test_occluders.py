@@ -283,3 +283,28 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
     # (512 leaders), the undecided rays: one coherence read.
     assert len(traced) == 4 and traced[:3] == [4096, 86, 512] and 0 < traced[3] < 4096
     assert len(reads) == 1
+
+
+@pytest.mark.parametrize("mode", ["spread", "batch"])
+def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
+    """The bottom level's leaders are ``stride**L`` rays apart, so under
+    ``occ_bottom=spread`` they take the loop of incoherent rays (persistent lanes) in a
+    coherent batch too, whose undecided rays keep the batch's loop; under "batch" both
+    take the batch's. The answer is the per-ray loop's either way."""
+    wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 14)
+    monkeypatch.setattr(occluders, "MIN_NODES", 1)
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    _opts(monkeypatch, occ_bottom=mode)
+    loops, wide_query = [], traverse._wide_query
+
+    def counted(loop, bvh, o, *args, **kwargs):
+        loops.append((loop, len(o[0])))
+        return wide_query(loop, bvh, o, *args, **kwargs)
+
+    monkeypatch.setattr(traverse, "_wide_query", counted)
+    ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
+    assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
+    # The counted sample (plain: counters), the bottom level, the undecided rays.
+    bottom = "persistent" if mode == "spread" else "plain"
+    assert loops[0] == ("plain", 512) and loops[1] == (bottom, 512)
+    assert loops[2][0] == "plain" and len(loops) == 3
