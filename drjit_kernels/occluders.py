@@ -131,9 +131,10 @@ def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
     """Whether ``occluded_refs`` with ``check`` takes the passes on these rays (what the
     cost model says, for reports)."""
     T = tv._wide_types(wb, o)
-    coherent = tv.packet_coherence(d) >= tv.COHERENT
-    trace = lambda o, d, t0, t1, act, *_: tv._occluded_refs(wb, o, d, t0, t1, False, act, False)[0]  # noqa: E731
-    return _decide(T, wb, (o, d, tmin, tmax, active), stride, coherent, trace)[2] is not None
+    c = tv.packet_coherence(d)
+    trace = tv.subset_trace(wb, lambda: c)  # the query's own, so the report is its answer
+    rays = (o, d, tmin, tmax, active)
+    return _decide(T, wb, rays, stride, c >= tv.COHERENT, trace)[2] is not None
 
 
 def _decide(T, wb, rays: tuple, stride: int, coherent: bool, trace: Callable) -> tuple:
@@ -369,9 +370,12 @@ def _worth_it(T, wb, rays: tuple, ref, full: float, stride: int, n: int):
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
     tested, got = _test_popular(T, ray, t1, ok, none, popular)
-    # ``_traversal_ns`` found traceable rays among a subset of these: ``w`` is not empty.
-    w = np.asarray(T.UInt32(got != NONE) | (tested << 1))[np.asarray(ok)]
-    decided = float((w & 1).mean())
-    tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
+    # One packed word per ray, one read-back (the mask read apart was a second kernel
+    # and sync). ``_traversal_ns`` found traceable rays among a subset of these, so the
+    # traceable ones are not none.
+    w = np.asarray(T.UInt32(ok) | (T.UInt32(got != NONE) << 1) | (tested << 2))
+    w = w[(w & 1) != 0]
+    decided = float(((w >> 1) & 1).mean())
+    tests = 2.0 + float((w >> 2).mean())  # the two neighbours', then the loop
     cached = _fixed_ns(full, stride, n) + TEST_NS * tests + (1 - decided) * RESIDUAL * full
     return popular if cached < GAIN * full else None

@@ -61,6 +61,7 @@ from __future__ import annotations
 import functools
 import importlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -590,6 +591,25 @@ def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     return (hit, nn, nt) if counters else hit
 
 
+def subset_trace(bvh, coherence: Callable[[], float]) -> Callable:
+    """``trace(o, d, tmin, tmax, active, spread=False)`` of ``occluders.occluded_refs``
+    on ``bvh``: the references of a subset of the batch whose ``packet_coherence`` is
+    ``coherence()``, traced in full on the loop the coherence picks. The rays no shared
+    occluder decided have the whole batch's coherence (conference, kitchen: 0.999 / 1.0
+    camera, 0.66 / 0.66 and 0.67 / 0.67 diffuse, 0.37 / 0.34 and 0.37 / 0.28 random;
+    one-off count), so it is read once, for the batch. ``spread``: rays far apart in the
+    batch (the bottom level of leaders), incoherent whatever the batch
+    (``OPTS["occ_bottom"]``)."""
+
+    def trace(o, d, tmin, tmax, active, spread=False):
+        c = coherence
+        if spread and OPTS["occ_bottom"] == "spread":
+            c = lambda: 0.0  # noqa: E731
+        return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False, coherence=c)[0]
+
+    return trace
+
+
 def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders=True,
                    hit_only=False, coherence=None):  # fmt: skip
     """(ref, nodes, tris) of an any-hit query: the reference of a triangle hit (NONE where
@@ -601,19 +621,7 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
     loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
     if loop == "occluders":
-
-        def trace(o, d, tmin, tmax, active, spread=False):
-            # A subset of the batch: the rays no shared occluder decided have the whole
-            # batch's coherence (conference, kitchen: 0.999 / 1.0 camera, 0.66 / 0.66
-            # and 0.67 / 0.67 diffuse, 0.37 / 0.34 and 0.37 / 0.28 random; one-off
-            # count), so its loop is chosen on the batch's figure, read once. ``spread``:
-            # rays far apart in the batch (the bottom level of leaders), incoherent
-            # whatever the batch (``OPTS["occ_bottom"]``).
-            c = coherence
-            if spread and OPTS["occ_bottom"] == "spread":
-                c = lambda: 0.0  # noqa: E731
-            return _occluded_refs(bvh, o, d, tmin, tmax, False, active, False, coherence=c)[0]
-
+        trace = subset_trace(bvh, coherence)
         check = coherence if OPTS["occluders"] == "auto" else None
         ref = _late("occluders").occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
         if ref is not None:

@@ -290,7 +290,8 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
     """The bottom level's leaders are ``stride**L`` rays apart, so under
     ``occ_bottom=spread`` they take the loop of incoherent rays (persistent lanes) in a
     coherent batch too, whose undecided rays keep the batch's loop; under "batch" both
-    take the batch's. The answer is the per-ray loop's either way."""
+    take the batch's, in the query and in its report (``takes_passes``). The answer is
+    the per-ray loop's either way."""
     wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 14)
     monkeypatch.setattr(occluders, "MIN_NODES", 1)
     monkeypatch.setattr(persistent, "MIN_NODES", 1)
@@ -308,3 +309,7 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
     bottom = "persistent" if mode == "spread" else "plain"
     assert loops[0] == ("plain", 512) and loops[1] == (bottom, 512)
     assert loops[2][0] == "plain" and len(loops) == 3
+    # The report (bench-trace's loop column) traces its bottom level on the same loop.
+    loops.clear()
+    assert occluders.takes_passes(wb, o, d, t0, t1, 8)
+    assert loops == [("plain", 512), (bottom, 512)]
