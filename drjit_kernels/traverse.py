@@ -82,8 +82,8 @@ STACK_SIZE = 128
 # planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
 # "select" (gather all six planes, then select); leaves: leaves per while-while round,
 # "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept);
-# root: "gather" (the root visited like any node) or "broadcast" (its loads from a
-# literal address, ``_root_visit``; README lever table: not kept); packets: "0" / "K" /
+# root: "broadcast" (the root's words read once per tree, ``_root_visit``) or "gather"
+# (the root visited like any node); packets: "0" / "K" /
 # "auto", K rays per lane (``packets.use_packets``); pop: "early" (the stack's top two
 # entries read before a node visit, so pops are selects) or "late" (read after the box
 # tests); push: "branch" (a visit's stack writes in a symbolic ``if`` that packets skip
@@ -115,7 +115,7 @@ OPTS = {
     "any_order": "leaves",
     "planes": "octant",
     "leaves": "1",
-    "root": "gather",
+    "root": "broadcast",
     "packets": "auto",
     "pop": "early",
     "push": "branch",
@@ -659,7 +659,8 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
         key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
                dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
                tuple(wb.bounds_lo), tuple(wb.bounds_hi), fold)  # fmt: skip
-        arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64)
+        arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64,
+                  wb.root)  # fmt: skip
         out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active)
         first = out["hit"] if fold else out.get("ref")
         ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
@@ -693,9 +694,10 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
     from .wide import WideBvh
 
     loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi, fold = key
-    box, child, tri, ref_tri, node_q, child64 = arrays
+    box, child, tri, ref_tri, node_q, child64, root = arrays
     # A tree of the recording's own (its report dict is no part of any key).
-    wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi)
+    wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi,
+                 root=root)  # fmt: skip
     ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
         ans = (ans[0] != NONE, *ans[1:])
@@ -753,14 +755,15 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
 def _wide_boxes_all(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """``_wide_boxes`` gathering all six planes of each slot, then picking near and far
     per lane: the form whose addresses do not depend on the ray (see ``_root_visit``)."""
+    if isinstance(node, _Root):
+        word = node.box.__getitem__
+    else:
+        word = lambda i: dr.gather(T.UInt64, box, (3 * w) * node + i, active)  # noqa: E731
     planes = []  # planes[p][slot]
     for p in range(6):
         vals = []
         for q in range(w // 2):
-            lo, hi = _split64(
-                T, dr.gather(T.UInt64, box, (3 * w) * node + (p * w // 2 + q), active)
-            )
-            vals += [lo, hi]
+            vals += _split64(T, word(p * w // 2 + q))
         planes.append(vals)
     return _slab_tests(ray, tmax, w, lambda p, j: planes[p][j])
 
@@ -825,14 +828,16 @@ def _q_record(T: _Types, nq, node, w: int, active) -> tuple:
     from .wide import q_words
 
     rec = q_words(w)
-    h0 = dr.gather(T.UInt64, nq, rec * node, active)
-    h1 = dr.gather(T.UInt64, nq, rec * node + 1, active)
+    if isinstance(node, _Root):
+        word = node.q.__getitem__
+    else:
+        word = lambda i: dr.gather(T.UInt64, nq, rec * node + i, active)  # noqa: E731
+    h0, h1 = word(0), word(1)
     ox, oy = _split64(T, h0)
     org = (ox, oy, dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF)))
     bexp = T.UInt32(h1 >> 32)
     scale = [dr.reinterpret_array(T.Float, ((bexp >> (8 * k)) & 0xFF) << 23) for k in range(3)]
-    words = [dr.gather(T.UInt64, nq, rec * node + 2 + i, active) for i in range(6 * w // 8)]
-    return org, scale, words
+    return org, scale, [word(2 + i) for i in range(6 * w // 8)]
 
 
 def _wide_boxes_q(T: _Types, nq, ray: _Ray, node, tmax, w: int, active):
@@ -913,12 +918,31 @@ def _tri_test(T: _Types, ray: _Ray, f: list, tmax, active):
     return _woop(T, ray, q, tmax, active)
 
 
+@dataclass
+class _Root:
+    """The words of wide node 0 that a root visit reads (``wide.root_words``), each a
+    width-1 array of the loop's types: ``q`` the 8-bit record, ``box`` the float planes,
+    ``kids`` the ``W`` child references."""
+
+    q: tuple
+    box: tuple
+    kids: tuple
+
+    @staticmethod
+    def of(T: _Types, wb) -> _Root:
+        q, box, kids = wb.root
+        return _Root(tuple(map(T.UInt64, q)), tuple(map(T.UInt64, box)), tuple(map(T.UInt32, kids)))
+
+
 class _WideData:
     """The arrays of a ``WideBvh`` as one backend's types, and the traversal's static
     parameters (``leaves_first``: see ``_node_step``)."""
 
-    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False) -> None:
+    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False,
+                 root: _Root | None = None) -> None:  # fmt: skip
         from .wide import COUNT_SHIFT
+
+        self.root = root  # the root visit's words (``_Root``), where it has one
 
         self.w = wb.width
         # Rounded up to a power of two: the size is part of the kernel, so an exact size
@@ -970,7 +994,7 @@ def _node_step(
     w = wd.w
     tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
-    node, fetch = (T.UInt32(0), True) if root else (cur, inner)
+    node, fetch = (wd.root, True) if root else (cur, inner)
     if wd.nq is not None and OPTS["qdecode"] == "ray":
         hits, tns = _wide_boxes_qr(T, wd.nq, ray, node, t, w, fetch)
     elif wd.nq is not None:
@@ -992,6 +1016,8 @@ def _node_step(
 
 def _wide_kids(T: _Types, wd: _WideData, node, fetch) -> list:
     """The ``w`` child references of wide ``node`` (``EMPTY`` for an unused slot)."""
+    if isinstance(node, _Root):
+        return list(node.kids)
     if OPTS["child64"] == "0":
         return [dr.gather(T.UInt32, wd.child, wd.w * node + j, fetch) for j in range(wd.w)]
     kids = []
@@ -1186,12 +1212,14 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     """The first node step of lanes still at the root (wide node 0), in a symbolic ``if``
     that packets skip once past it; ``st`` as in ``_leaf_rounds``, updated in place.
 
-    Why a step of its own: every lane of a packet starts at the root, so its 14 loads
-    can use a literal address, which the LLVM backend turns into broadcast loads instead
-    of 16-lane gathers (2M lanes x 12 loads: 0.53 against 4.5 ms). Rays that miss the
-    scene, one root visit each, went from 117 to 163-185 Mrays/s (museum-composite), but
-    on the benchmark's rays the change stayed within run-to-run noise (README lever
-    table), so it is a switch (``OPTS["root"] = "broadcast"``), off by default."""
+    Why a step of its own: every lane of a packet starts at the root, so its words can
+    be width-1 arrays read once per tree (``wide.root_words``), which a loop reads with
+    broadcast loads instead of 16-lane gathers. Museum-composite camera rays, any hit
+    (one node and 0.9 triangles a ray), kernel history of one process: 5.9 -> 4.6 ms;
+    the Cornell box 7.8 -> 7.3 ms; incoherent rays and the rays of shared occluders
+    level (README lever table). The switch's first form gathered the words at a literal
+    address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
+    replayed, it changed nothing, and it was off by default."""
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
 
     def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
@@ -1210,7 +1238,8 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
     T = _wide_types(wb, o)
-    wd = _WideData(T, wb, any_hit)
+    root = _Root.of(T, wb) if OPTS["root"] == "broadcast" else None
+    wd = _WideData(T, wb, any_hit, root=root)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)

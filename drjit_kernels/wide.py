@@ -74,6 +74,9 @@ class WideBvh:
     bounds_lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
     bounds_hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
     report: dict = field(default_factory=dict)
+    # Node 0's words as width-1 arrays (``root_words``): (8-bit record, float planes,
+    # child references), read by a root visit (``traverse._root_visit``).
+    root: tuple = ((), (), ())
 
     @property
     def num_nodes(self) -> int:
@@ -169,9 +172,13 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     UInt32 = dr.uint32_array_t(type(bvh.node_bounds))
     UInt64 = dr.uint64_array_t(type(bvh.node_bounds))
     q = quantise_dr(boxes, child.reshape(-1, width) != EMPTY, UInt64) if quantised else None
+    root = root_words(q, planes[0].reshape(-1).view(np.uint64), child[:width], width, UInt64)
     return WideBvh(
+        root=root,
         node_q=q,
-        child64=UInt64(child.view(np.uint64)),
+        # A copy: an array on a view of node_child's buffer shared its memory, and a
+        # frozen replay then rebound node_child to it (test_replays_keep_their_own_tree).
+        child64=UInt64(child.view(np.uint64).copy()),
         width=width,
         node_box=UInt64(planes.reshape(-1).view(np.uint64)),
         node_child=UInt32(child),
@@ -182,6 +189,26 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
         bounds_lo=tuple(bvh.bounds_lo),
         bounds_hi=tuple(bvh.bounds_hi),
         report={"depth": len(levels_ref), "nodes": len(child) // width},
+    )
+
+
+def root_words(q: Any, box: np.ndarray, kids: np.ndarray, width: int, UInt64: type) -> tuple:
+    """``WideBvh.root`` of a tree: the root's 8-bit record (``q_words`` words of ``q``,
+    none without 8-bit nodes), float planes ``box`` (``3 W`` words) and child references
+    ``kids``, each word its own width-1 array.
+
+    Why (``traverse._root_visit``): a loop reads a width-1 array with one broadcast load
+    where a node read is a 16-lane gather per word, and Dr.Jit's own broadcast of a
+    gather at a literal address does not happen inside a ``dr.freeze`` recording, where
+    every evaluated query runs. Read here once per tree, the words are a recording's
+    inputs like the tree's arrays, and values, not literals (``dr.opaque``): one kernel
+    and one recording serve every tree."""
+    UInt32 = dr.uint32_array_t(UInt64)
+    qw = [] if q is None else np.asarray(dr.gather(UInt64, q, dr.arange(UInt32, q_words(width))))
+    return (
+        tuple(dr.opaque(UInt64, int(v)) for v in qw),
+        tuple(dr.opaque(UInt64, int(v)) for v in box),
+        tuple(dr.opaque(UInt32, int(v)) for v in kids),
     )
 
 

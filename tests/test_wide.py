@@ -318,7 +318,7 @@ def test_combined_step_orders_take_the_same_steps(monkeypatch):
 
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
 def test_root_visit_with_broadcast_loads_matches(n_rays, monkeypatch):
-    """The ``root=broadcast`` switch (the root's loads from a literal address) gives the
+    """The ``root=broadcast`` switch (the root's words read once per tree) gives the
     same hits and counters as visiting the root like any node, also with invalid and
     inactive lanes (their packets take both branches of the root step)."""
     rng = np.random.default_rng(n_rays + 1)
@@ -337,6 +337,40 @@ def test_root_visit_with_broadcast_loads_matches(n_rays, monkeypatch):
         out[root] += [occ.numpy(), nodes.numpy(), tris.numpy()]
     for a, b in zip(out["gather"], out["broadcast"], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
+
+
+@pytest.mark.parametrize("root", ["gather", "broadcast"])
+@pytest.mark.parametrize("quantised", [False, True])
+def test_replays_keep_their_own_tree(root, quantised, monkeypatch):
+    """Evaluated (replayed) queries, call after call, on two trees of the same sizes (one
+    recording serves both): the answers of the first, traced calls, and the trees' arrays
+    left as they were. With the root's words read once per tree (``WideBvh.root``,
+    ``root=broadcast``) too. A bug: ``child64`` was made from a view of ``node_child``'s
+    numpy buffer, the two arrays shared memory, and a replay rebound ``node_child`` to
+    ``child64`` (half its width: ``MIN_NODES`` rules then read half the nodes)."""
+
+    def tree(seed: int):  # one big triangle spans [-2, 2]^3: the same bounds
+        pos, idx = soup(np.random.default_rng(seed), 400)
+        n = len(pos)
+        pos = np.concatenate([pos, np.float32([[-2, -2, -2], [2, 2, 2], [2, -2, 2]])])
+        idx = np.concatenate([idx, np.array([[n, n + 1, n + 2]], idx.dtype)])
+        return wide.collapse(median_split_bvh(pos, idx), 4, quantised=quantised)
+
+    trees = [tree(0), tree(100)]
+    keys = {(t.stack_bound, t.num_triangles, t.bounds_lo, t.bounds_hi) for t in trees}
+    assert len(keys) == 1 and trees[0].root[1][0].numpy() != trees[1].root[1][0].numpy()
+    rays, active = _persistent_case(np.random.default_rng(11), 4000)
+    _opts(monkeypatch, persistent="0", packets="0", occluders="0")
+    want = [[_query(wb, rays, active, a) for a in (False, True)] for wb in trees]
+    before = [(wb.node_child.index, wb.child64.index) for wb in trees]
+    _opts(monkeypatch, root=root)
+    for _ in range(3):
+        for wb, exp in zip(trees, want, strict=True):
+            got = [_query(wb, rays, active, a) for a in (False, True)]
+            for a, b in zip(got[0] + [got[1]], exp[0] + [exp[1]], strict=True):
+                assert np.array_equal(a, b, equal_nan=True)
+    assert [(wb.node_child.index, wb.child64.index) for wb in trees] == before
+    assert quantised == bool(trees[0].root[0]) and len(trees[0].root[2]) == 4
 
 
 def test_persistent_rule(monkeypatch):
