@@ -1238,7 +1238,9 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
     T = _wide_types(wb, o)
-    root = _Root.of(T, wb) if OPTS["root"] == "broadcast" else None
+    # A tree made without its root's words (``WideBvh.root`` left empty) visits the
+    # root like any node.
+    root = _Root.of(T, wb) if OPTS["root"] == "broadcast" and wb.root[2] else None
     wd = _WideData(T, wb, any_hit, root=root)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
@@ -1271,7 +1273,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
 
     def body_ww(*st):
         st = list(st)
-        if OPTS["root"] == "broadcast":
+        if wd.root is not None:
             _root_visit(T, wd, ray, st, counters)
         _leaf_rounds(T, wd, ray, st, any_hit, counters)
         return tuple(st)

@@ -176,8 +176,8 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     return WideBvh(
         root=root,
         node_q=q,
-        # A copy: an array on a view of node_child's buffer shared its memory, and a
-        # frozen replay then rebound node_child to it (test_replays_keep_their_own_tree).
+        # A copy: made on a view of node_child's buffer (and so, presumably, sharing its
+        # memory), a frozen replay rebound node_child to it (test_replays_keep_their_own_tree).
         child64=UInt64(child.view(np.uint64).copy()),
         width=width,
         node_box=UInt64(planes.reshape(-1).view(np.uint64)),

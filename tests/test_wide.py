@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import drjit as dr
 import numpy as np
 import pytest
@@ -371,6 +373,10 @@ def test_replays_keep_their_own_tree(root, quantised, monkeypatch):
                 assert np.array_equal(a, b, equal_nan=True)
     assert [(wb.node_child.index, wb.child64.index) for wb in trees] == before
     assert quantised == bool(trees[0].root[0]) and len(trees[0].root[2]) == 4
+    bare = dataclasses.replace(trees[0], root=((), (), ()))  # no root words: like any node
+    got = [_query(bare, rays, active, a) for a in (False, True)]
+    for a, b in zip(got[0] + [got[1]], want[0][0] + [want[0][1]], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
 
 
 def test_persistent_rule(monkeypatch):
