@@ -195,14 +195,19 @@ def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
     turns down on the count, the decision was 14% of the query (kernel history). The
     bottom level itself is traced only once the count has not turned the passes down."""
     _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
-    ok = _rays(T, wb, *rays)[2]
-    # Read back as one packed word per ray: the traceable lanes' counts.
-    word = T.UInt32(ok) | (dr.minimum(nodes, 0x7F) << 1) | (dr.minimum(tris, 0xFF) << 8)
-    w = np.asarray(word)
-    w = w[(w & 1) != 0]
+    w = _traceable(
+        T, _rays(T, wb, *rays)[2], dr.minimum(nodes, 0x7F) | (dr.minimum(tris, 0xFF) << 7)
+    )
     if not len(w):
         return None
-    return UNIT_NS[coherent] * float(NODE_TESTS * ((w >> 1) & 0x7F).mean() + (w >> 8).mean())
+    return UNIT_NS[coherent] * float(NODE_TESTS * (w & 0x7F).mean() + (w >> 7).mean())
+
+
+def _traceable(T, ok, word) -> np.ndarray:
+    """``word`` (UInt32 below ``2**31``) of the traceable lanes ``ok``, read back as one
+    packed word per ray: one kernel and one sync (a mask read apart was a second)."""
+    w = np.asarray(T.UInt32(ok) | (word << 1))
+    return w[(w & 1) != 0] >> 1
 
 
 def _fixed_ns(full: float, stride: int, n: int) -> float:
@@ -370,12 +375,9 @@ def _worth_it(T, wb, rays: tuple, ref, full: float, stride: int, n: int):
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
     tested, got = _test_popular(T, ray, t1, ok, none, popular)
-    # One packed word per ray, one read-back (the mask read apart was a second kernel
-    # and sync). ``_traversal_ns`` found traceable rays among a subset of these, so the
-    # traceable ones are not none.
-    w = np.asarray(T.UInt32(ok) | (T.UInt32(got != NONE) << 1) | (tested << 2))
-    w = w[(w & 1) != 0]
-    decided = float(((w >> 1) & 1).mean())
-    tests = 2.0 + float((w >> 2).mean())  # the two neighbours', then the loop
+    # ``_traversal_ns`` found traceable rays among a subset of these: there are some.
+    w = _traceable(T, ok, T.UInt32(got != NONE) | (tested << 1))
+    decided = float((w & 1).mean())
+    tests = 2.0 + float((w >> 1).mean())  # the two neighbours', then the loop
     cached = _fixed_ns(full, stride, n) + TEST_NS * tests + (1 - decided) * RESIDUAL * full
     return popular if cached < GAIN * full else None

@@ -755,10 +755,7 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
 def _wide_boxes_all(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """``_wide_boxes`` gathering all six planes of each slot, then picking near and far
     per lane: the form whose addresses do not depend on the ray (see ``_root_visit``)."""
-    if isinstance(node, _Root):
-        word = node.box.__getitem__
-    else:
-        word = lambda i: dr.gather(T.UInt64, box, (3 * w) * node + i, active)  # noqa: E731
+    word = _words(T, box, 3 * w, node, "box", active)
     planes = []  # planes[p][slot]
     for p in range(6):
         vals = []
@@ -827,11 +824,7 @@ def _q_record(T: _Types, nq, node, w: int, active) -> tuple:
     ``2^e``, the plane words as UInt64); ``wide.q_words(w)`` gathers."""
     from .wide import q_words
 
-    rec = q_words(w)
-    if isinstance(node, _Root):
-        word = node.q.__getitem__
-    else:
-        word = lambda i: dr.gather(T.UInt64, nq, rec * node + i, active)  # noqa: E731
+    word = _words(T, nq, q_words(w), node, "q", active)
     h0, h1 = word(0), word(1)
     ox, oy = _split64(T, h0)
     org = (ox, oy, dr.reinterpret_array(T.Float, T.UInt32(h1 & 0xFFFFFFFF)))
@@ -918,6 +911,14 @@ def _tri_test(T: _Types, ray: _Ray, f: list, tmax, active):
     return _woop(T, ray, q, tmax, active)
 
 
+def _words(T: _Types, arr, size: int, node, field: str, active) -> Callable:
+    """``word(i)``: UInt64 ``i`` of ``node``'s ``size``-word record in ``arr``, a gather
+    per lane, or, where ``node`` is the root's ``_Root``, its width-1 ``field``."""
+    if isinstance(node, _Root):
+        return getattr(node, field).__getitem__
+    return lambda i: dr.gather(T.UInt64, arr, size * node + i, active)
+
+
 @dataclass
 class _Root:
     """The words of wide node 0 that a root visit reads (``wide.root_words``), each a
@@ -938,12 +939,12 @@ class _WideData:
     """The arrays of a ``WideBvh`` as one backend's types, and the traversal's static
     parameters (``leaves_first``: see ``_node_step``)."""
 
-    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False,
-                 root: _Root | None = None) -> None:  # fmt: skip
+    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False) -> None:
         from .wide import COUNT_SHIFT
 
-        self.root = root  # the root visit's words (``_Root``), where it has one
-
+        # The root visit's words (``_root_visit``) under ``OPTS["root"] = "broadcast"``;
+        # a tree made without them (``WideBvh.root`` left empty) visits it like any node.
+        self.root = _Root.of(T, wb) if OPTS["root"] == "broadcast" and wb.root[2] else None
         self.w = wb.width
         # Rounded up to a power of two: the size is part of the kernel, so an exact size
         # per tree would compile a new traversal kernel for almost every scene.
@@ -1238,10 +1239,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
 def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
     T = _wide_types(wb, o)
-    # A tree made without its root's words (``WideBvh.root`` left empty) visits the
-    # root like any node.
-    root = _Root.of(T, wb) if OPTS["root"] == "broadcast" and wb.root[2] else None
-    wd = _WideData(T, wb, any_hit, root=root)
+    wd = _WideData(T, wb, any_hit)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)

@@ -64,6 +64,9 @@ def _as_mi(bvh: Bvh | WideBvh) -> Bvh | WideBvh:
             node_child=mi.UInt32(bvh.node_child),
             tri=u64(bvh.tri),
             ref_tri=mi.UInt32(bvh.ref_tri),
+            root=tuple(
+                tuple(map(t, g)) for t, g in zip((u64, u64, mi.UInt32), bvh.root, strict=True)
+            ),
         )
     return dataclasses.replace(
         bvh,
