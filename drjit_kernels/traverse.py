@@ -1215,10 +1215,11 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
     Why a step of its own: every lane of a packet starts at the root, so its words can
     be width-1 arrays read once per tree (``wide.root_words``), which a loop reads with
-    broadcast loads instead of 16-lane gathers. Museum-composite camera rays, any hit
-    (one node and 0.9 triangles a ray), kernel history of one process: 5.9 -> 4.6 ms;
-    the Cornell box 7.8 -> 7.3 ms; incoherent rays and the rays of shared occluders
-    level (README lever table). The switch's first form gathered the words at a literal
+    broadcast loads instead of 16-lane gathers. Camera rays, any hit, kernel times
+    (``trbvh bench-levers SCENE "" root=gather --sets primary --repeat 11 --clock
+    kernels``): museum-composite (one node and 0.9 triangles a ray) 6.7 -> 5.1 ms, the
+    Cornell box 8.8 -> 8.1; incoherent rays and the rays of shared occluders level
+    (README lever table). The switch's first form gathered the words at a literal
     address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
     replayed, it changed nothing, and it was off by default."""
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st

@@ -6,7 +6,10 @@ order, quantised nodes, ray sorting...). Each variant is a comma-separated list 
 queries and every variant run ``--repeat`` times in turn, the best of each kept, so all
 variants see the same machine state; ratios are to Mitsuba's time in the same run.
 ``--clock cpu`` times process CPU time instead of wall time: steadier when other jobs share
-the machine (it sums all threads, Embree's included). Every variant's hits are checked
+the machine (it sums all threads, Embree's included). ``--clock kernels`` sums the
+execution times of the kernels a query launched (``dr.kernel_history``; Mitsuba's kernel
+includes its Embree calls): the traversal alone, without the Python, launch and read-back
+gaps between kernels that wall time adds. Every variant's hits are checked
 against the first variant's (``diff`` = rays whose t or occlusion differ).
 """
 
@@ -25,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sets", default="primary,diffuse,random", help="comma-separated ray sets")
     p.add_argument("--rays", type=int, default=1_000_000, help="rays per set")
     p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept")
-    p.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    p.add_argument("--clock", choices=("wall", "cpu", "kernels"), default="wall")
     p.set_defaults(func=run)
 
 
@@ -61,6 +64,11 @@ def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
 
     def timed(fn) -> float:
         dr.sync_thread()
+        if clock == "kernels":
+            dr.kernel_history()  # drop what earlier launches left
+            dr.eval(fn())
+            dr.sync_thread()
+            return 1e-3 * sum(k.get("execution_time", 0.0) for k in dr.kernel_history())
         t0 = clock()
         dr.eval(fn())
         dr.sync_thread()
@@ -101,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
     wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
     acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
     sets = ray_sets(scene, st.positions, st.indices, args.rays)
-    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock, "kernels")
+    history = dr.flag(dr.JitFlag.KernelHistory)
+    if args.clock == "kernels":
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
     print("| scene | rays | variant | closest ratio | ms | any-hit ratio | ms | diff |")
     print("|---|---|---|---:|---:|---:|---:|---:|")
     try:
@@ -110,13 +121,14 @@ def run(args: argparse.Namespace) -> int:
             for v in variants:
                 print(
                     f"| {name} | {s} {len(sets[s]):,} | {v or 'defaults'} "
-                    f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.0f} "
-                    f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.0f} "
+                    f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.1f} "
+                    f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.1f} "
                     f"| {b['diff', v]} |"
                 )
     finally:
         traverse.OPTS.clear()
         traverse.OPTS.update(base)
+        dr.set_flag(dr.JitFlag.KernelHistory, history)
     print(f"\nclock: {args.clock}; ratio = Mitsuba's time / ours (same run); threads: "
           f"{dr.thread_count()}; {machine.describe()}")  # fmt: skip
     return 0

@@ -409,3 +409,19 @@ def test_bench_levers_cli(capsys):
 
     assert traverse.OPTS["persistent"] == "auto"  # switches restored
     assert cli.main(["bench-levers", "cornell-box", "warp=9", "--rays", "100"]) == 2
+
+
+def test_bench_levers_kernel_clock(capsys):
+    """``--clock kernels``: times from the kernel history, the flag restored after."""
+    import drjit as dr
+
+    args = ["bench-levers", "cornell-box", "", "root=gather", "--rays", "3000", "--repeat",
+            "1", "--sets", "primary", "--clock", "kernels"]  # fmt: skip
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    rows = [r.split("|") for r in out.splitlines() if r.startswith("| cornell-box")]
+    # Ratios of kernel times: an empty history (0 s) would divide by zero.
+    assert len(rows) == 2 and all(0 < float(r[k]) < 1e6 for r in rows for k in (4, 6))
+    assert all(r[8].strip() == "0" for r in rows)
+    assert "clock: kernels" in out
+    assert not dr.flag(dr.JitFlag.KernelHistory)
