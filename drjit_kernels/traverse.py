@@ -71,41 +71,42 @@ import numpy as np
 from .layout import LEAF_BIT, Bvh, scene_extent
 
 STACK_SIZE = 128
-# Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest found.
-# structure: "while_while" (Aila & Laine) or "combined" (one loop, node + triangle phase
-# per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit node boxes, "0",
-# "1" (every loop) or "auto" (persistent lanes only); trees without them (a WideBvh not
-# built with quantised=True, widths not a multiple of 4) read float boxes;
-# sort_rays: Morton-sort rays before tracing; persistent: "0" / "1" / "auto" (see
+# Lever switches, for benchmarks (trbvh bench-trace); the defaults are the fastest
+# found. structure: "while_while" (Aila & Laine) or "combined" (one loop, node +
+# triangle phase per trip); child64: read child refs as UInt64 pairs; quantised: 8-bit
+# node boxes, "0", "1" (every loop) or "auto" (persistent lanes only); trees without
+# them (a WideBvh not built with quantised=True, widths not a multiple of 4) read float
+# boxes; sort_rays: Morton-sort rays before tracing; persistent: "0" / "1" / "auto" (see
 # ``persistent.use_persistent``); any_order: child order of any-hit queries, "leaves"
-# (leaf children first, then nearest) or "near" (nearest first);
-# planes: "octant" (gather each axis's near/far plane by the ray's direction sign) or
-# "select" (gather all six planes, then select); leaves: leaves per while-while round,
-# "1" or "2" (postponed leaf tests, Aila & Laine 2009; README lever table: not kept);
-# root: "broadcast" (the root's words read once per tree, ``_root_visit``) or "gather"
-# (the root visited like any node); packets: "0" / "K" /
-# "auto", K rays per lane (``packets.use_packets``); pop: "early" (the stack's top two
-# entries read before a node visit, so pops are selects) or "late" (read after the box
-# tests); push: "branch" (a visit's stack writes in a symbolic ``if`` that packets skip
-# when no lane pushes, ``_push``) or "masked" (written by every visit); persistent_step:
-# the persistent loop's trip, "combined" (``_combined_step``) or "rounds" (one
-# while-while round, ``_leaf_rounds``); swap_every: persistent lanes
-# whose ray is done take the next one every this many trips (a power of two);
-# occluders: any hit through occluders shared between the rays of a batch, "0" / "K"
-# (every K-th ray a leader, no cost model) / "auto" (``occluders.use_occluders``);
-# freeze: "1" evaluated queries on wide trees replay a recorded loop, "0" they trace it
-# at every call (``_wide_query``); chunk: rays a persistent lane claims from the shared
-# queue at once, at most (``persistent.queue_chunk``); step_order: a combined step's
-# order, "tri" (the pending triangle, then a node) or "node" (``_combined_step``);
-# qdecode: the 8-bit nodes' box test, "ray" (slabs in the ray's frame, one FMA a plane,
-# ``_wide_boxes_qr``) or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``;
-# plain and persistent loops: the packet loop always works in the rays' frames);
-# occ_popular: where shared occluders test the popular ones, "upper" (every level but the
-# top one of coherent batches, ``occluders._level``) or "all"; occ_phases: the ends of
-# the popular tests' phases, ":"-separated, each phase after the first on the rays still
-# undecided, compacted (``occluders._popular_phases``; "16": one phase); occ_bottom: the
-# loop of the shared occluders' bottom level (leaders ``stride**L`` rays apart),
-# "spread" (the one for incoherent rays) or "batch" (the one the batch's coherence picks).
+# (leaf children first, then nearest) or "near" (nearest first); planes: "octant"
+# (gather each axis's near/far plane by the ray's direction sign) or "select" (gather
+# all six planes, then select); leaves: leaves per while-while round, "1" or "2"
+# (postponed leaf tests, Aila & Laine 2009; README lever table: not kept); root:
+# "broadcast" (the root's words read once per tree, ``_root_visit``) or "gather" (the
+# root visited like any node); level1: "select" (the root's inner children's words read
+# once per tree, picked per lane by selects, ``_level1_visit``) or "gather"; packets:
+# "0" / "K" / "auto", K rays per lane (``packets.use_packets``); pop: "early" (the
+# stack's top two entries read before a node visit, so pops are selects) or "late" (read
+# after the box tests); push: "branch" (a visit's stack writes in a symbolic ``if`` that
+# packets skip when no lane pushes, ``_push``) or "masked" (written by every visit);
+# persistent_step: the persistent loop's trip, "combined" (``_combined_step``) or
+# "rounds" (one while-while round, ``_leaf_rounds``); swap_every: persistent lanes whose
+# ray is done take the next one every this many trips (a power of two); occluders: any
+# hit through occluders shared between the rays of a batch, "0" / "K" (every K-th ray a
+# leader, no cost model) / "auto" (``occluders.use_occluders``); freeze: "1" evaluated
+# queries on wide trees replay a recorded loop, "0" they trace it at every call
+# (``_wide_query``); chunk: rays a persistent lane claims from the shared queue at once,
+# at most (``persistent.queue_chunk``); step_order: a combined step's order, "tri" (the
+# pending triangle, then a node) or "node" (``_combined_step``); qdecode: the 8-bit
+# nodes' box test, "ray" (slabs in the ray's frame, one FMA a plane, ``_wide_boxes_qr``)
+# or "plane" (each plane decoded, then the float test, ``_wide_boxes_q``; plain and
+# persistent loops: the packet loop always works in the rays' frames); occ_popular:
+# where shared occluders test the popular ones, "upper" (every level but the top one of
+# coherent batches, ``occluders._level``) or "all"; occ_phases: the ends of the popular
+# tests' phases, ":"-separated, each phase after the first on the rays still undecided,
+# compacted (``occluders._popular_phases``; "16": one phase); occ_bottom: the loop of
+# the shared occluders' bottom level (leaders ``stride**L`` rays apart), "spread" (the
+# one for incoherent rays) or "batch" (the one the batch's coherence picks).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -116,6 +117,7 @@ OPTS = {
     "planes": "octant",
     "leaves": "1",
     "root": "broadcast",
+    "level1": "select",
     "packets": "auto",
     "pop": "early",
     "push": "branch",
@@ -660,7 +662,7 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
                dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
                tuple(wb.bounds_lo), tuple(wb.bounds_hi), fold)  # fmt: skip
         arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64,
-                  wb.root)  # fmt: skip
+                  wb.root, wb.level1)  # fmt: skip
         out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active)
         first = out["hit"] if fold else out.get("ref")
         ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
@@ -694,10 +696,10 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
     from .wide import WideBvh
 
     loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi, fold = key
-    box, child, tri, ref_tri, node_q, child64, root = arrays
+    box, child, tri, ref_tri, node_q, child64, root, level1 = arrays
     # A tree of the recording's own (its report dict is no part of any key).
     wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi,
-                 root=root)  # fmt: skip
+                 root=root, level1=level1)  # fmt: skip
     ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
         ans = (ans[0] != NONE, *ans[1:])
@@ -930,9 +932,28 @@ class _Root:
     kids: tuple
 
     @staticmethod
-    def of(T: _Types, wb) -> _Root:
-        q, box, kids = wb.root
+    def of(T: _Types, words: tuple) -> _Root:
+        """From ``wide.root_words``'s (record, planes, references)."""
+        q, box, kids = words
         return _Root(tuple(map(T.UInt64, q)), tuple(map(T.UInt64, box)), tuple(map(T.UInt32, kids)))
+
+    @staticmethod
+    def pick(level1: list, cur) -> _Root:
+        """The words of node ``cur``, one of ``level1``'s (index, ``_Root``), per lane:
+        a chain of selects, no load."""
+        picks = [cur == i for i, _ in level1[:-1]]
+
+        def field(name: str) -> tuple:
+            cols = [getattr(r, name) for _, r in level1]
+            out = []
+            for j in range(len(cols[0])):
+                v = cols[-1][j]
+                for m, c in zip(reversed(picks), reversed(cols[:-1]), strict=True):
+                    v = dr.select(m, c[j], v)
+                out.append(v)
+            return tuple(out)
+
+        return _Root(field("q"), field("box"), field("kids"))
 
 
 class _WideData:
@@ -944,7 +965,10 @@ class _WideData:
 
         # The root visit's words (``_root_visit``) under ``OPTS["root"] = "broadcast"``;
         # a tree made without them (``WideBvh.root`` left empty) visits it like any node.
-        self.root = _Root.of(T, wb) if OPTS["root"] == "broadcast" and wb.root[2] else None
+        self.root = _Root.of(T, wb.root) if OPTS["root"] == "broadcast" and wb.root[2] else None
+        # The depth-1 visit's (``_level1_visit``), under the root visit only.
+        on1 = self.root is not None and OPTS["level1"] == "select"
+        self.level1 = [(T.UInt32(i), _Root.of(T, r)) for i, r in wb.level1] if on1 else []
         self.w = wb.width
         # Rounded up to a power of two: the size is part of the kernel, so an exact size
         # per tree would compile a new traversal kernel for almost every scene.
@@ -982,25 +1006,23 @@ def _wide_types(wb, o) -> _Types:
     return T
 
 
-def _node_step(
-    T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node, root: bool = False
-):
+def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node, top=None):
     """One wide node visit of lanes ``in_node``; ``st`` = [cur, sp, stack, tc, te, t, nn,
     nb], updated in place. A lane that reaches a leaf loads its triangle range and pops
-    its next node in the same step. ``root``: every lane of ``in_node`` is at the root
-    (``_root_visit``), whose loads then use a literal address."""
+    its next node in the same step. ``top``: the words of every lane's node, a
+    ``_Root`` (``_root_visit``, ``_level1_visit``), read instead of gathered."""
     from .wide import EMPTY
 
     cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
     tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
-    node, fetch = (wd.root, True) if root else (cur, inner)
+    node, fetch = (top, True) if top is not None else (cur, inner)
     if wd.nq is not None and OPTS["qdecode"] == "ray":
         hits, tns = _wide_boxes_qr(T, wd.nq, ray, node, t, w, fetch)
     elif wd.nq is not None:
         hits, tns = _wide_boxes_q(T, wd.nq, ray, node, t, w, fetch)
-    elif root:
+    elif top is not None:
         hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)
     else:
         hits, tns = _wide_boxes(T, wd.box, ray, node, t, w, fetch)
@@ -1226,7 +1248,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
     def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
         s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, cur == 0, root=True)
+        _node_step(T, wd, ray, s, counters, cur == 0, top=wd.root)
         return (*s, ni + 1 if counters else ni)
 
     def skip(cur, sp, stack, tc, te, t, nn, nb, ni):
@@ -1234,6 +1256,36 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
 
     cur, sp, stack, tc, te, t, nn, nb, ni = dr.if_stmt(
         (cur, sp, stack, tc, te, t, nn, nb, ni), cur == 0, visit, skip, label="trbvh_root"
+    )
+    st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
+
+
+def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, any_hit: bool,
+                  counters: bool) -> None:  # fmt: skip
+    """The node step of lanes at a depth-1 node (an inner child of the root), with no
+    triangle pending, in a symbolic ``if`` that packets skip when none is; ``st`` as in
+    ``_leaf_rounds``, updated in place.
+
+    Why: right after the root visit nearly every lane of a packet sits at one of the
+    root's at most ``W`` inner children, so the words of its node can be picked among
+    theirs (``WideBvh.level1``, width-1 arrays) by selects, where a node read is a
+    16-lane gather per word."""
+    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+    at1 = cur == wd.level1[0][0]
+    for i, _ in wd.level1[1:]:
+        at1 |= cur == i
+    on = _unhit(at1 & (tc >= te), ref, any_hit)
+
+    def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
+        s = [cur, sp, stack, tc, te, t, nn, nb]
+        _node_step(T, wd, ray, s, counters, on, top=_Root.pick(wd.level1, cur))
+        return (*s, ni + 1 if counters else ni)
+
+    def skip(cur, sp, stack, tc, te, t, nn, nb, ni):
+        return cur, sp, stack, tc, te, t, nn, nb, ni
+
+    cur, sp, stack, tc, te, t, nn, nb, ni = dr.if_stmt(
+        (cur, sp, stack, tc, te, t, nn, nb, ni), on, visit, skip, label="trbvh_level1"
     )
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 
@@ -1274,6 +1326,8 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
         st = list(st)
         if wd.root is not None:
             _root_visit(T, wd, ray, st, counters)
+        if wd.level1:
+            _level1_visit(T, wd, ray, st, any_hit, counters)
         _leaf_rounds(T, wd, ray, st, any_hit, counters)
         return tuple(st)
 

@@ -77,6 +77,9 @@ class WideBvh:
     # Node 0's words as width-1 arrays (``root_words``): (8-bit record, float planes,
     # child references), read by a root visit (``traverse._root_visit``).
     root: tuple = ((), (), ())
+    # The root's inner children's words (``level1_words``), read by a depth-1 visit
+    # (``traverse._level1_visit``): ((index, (record, planes, references)), ...).
+    level1: tuple = ()
 
     @property
     def num_nodes(self) -> int:
@@ -172,9 +175,10 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     UInt32 = dr.uint32_array_t(type(bvh.node_bounds))
     UInt64 = dr.uint64_array_t(type(bvh.node_bounds))
     q = quantise_dr(boxes, child.reshape(-1, width) != EMPTY, UInt64) if quantised else None
-    root = root_words(q, planes[0].reshape(-1).view(np.uint64), child[:width], width, UInt64)
+    box_words = planes.reshape(len(planes), -1).view(np.uint64)
     return WideBvh(
-        root=root,
+        root=root_words(q, box_words, child, width, UInt64),
+        level1=level1_words(q, box_words, child, width, UInt64),
         node_q=q,
         # A copy: made on a view of node_child's buffer (and so, presumably, sharing its
         # memory), a frozen replay rebound node_child to it (test_replays_keep_their_own_tree).
@@ -192,10 +196,12 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     )
 
 
-def root_words(q: Any, box: np.ndarray, kids: np.ndarray, width: int, UInt64: type) -> tuple:
-    """``WideBvh.root`` of a tree: the root's 8-bit record (``q_words`` words of ``q``,
-    none without 8-bit nodes), float planes ``box`` (``3 W`` words) and child references
-    ``kids``, each word its own width-1 array.
+def root_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type,
+               node: int = 0) -> tuple:  # fmt: skip
+    """``WideBvh.root`` of a tree: the 8-bit record of wide ``node`` (``q_words`` words
+    of ``q``, none without 8-bit nodes), its float planes (row ``node`` of ``box``,
+    ``3 W`` words a node) and its child references (of ``child``, ``W`` a node), each
+    word its own width-1 array.
 
     Why (``traverse._root_visit``): a loop reads a width-1 array with one broadcast load
     where a node read is a 16-lane gather per word, and Dr.Jit's own broadcast of a
@@ -204,12 +210,27 @@ def root_words(q: Any, box: np.ndarray, kids: np.ndarray, width: int, UInt64: ty
     inputs like the tree's arrays, and values, not literals (``dr.opaque``): one kernel
     and one recording serve every tree."""
     UInt32 = dr.uint32_array_t(UInt64)
-    qw = [] if q is None else np.asarray(dr.gather(UInt64, q, dr.arange(UInt32, q_words(width))))
+    qw = []
+    if q is not None:
+        qw = np.asarray(
+            dr.gather(UInt64, q, dr.arange(UInt32, q_words(width)) + node * q_words(width))
+        )
     return (
         tuple(dr.opaque(UInt64, int(v)) for v in qw),
-        tuple(dr.opaque(UInt64, int(v)) for v in box),
-        tuple(dr.opaque(UInt32, int(v)) for v in kids),
+        tuple(dr.opaque(UInt64, int(v)) for v in box[node]),
+        tuple(dr.opaque(UInt32, int(v)) for v in child[node * width : (node + 1) * width]),
     )
+
+
+def level1_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type) -> tuple:
+    """``WideBvh.level1``: (index, record) of each inner child of the root, ``index`` a
+    width-1 UInt32 and ``record`` its words as ``root_words`` gives them. A visit of a
+    depth-1 node picks its words among these by selects (``traverse._level1_visit``):
+    right after the root, the lanes of a packet sit at one of at most ``W`` nodes."""
+    UInt32 = dr.uint32_array_t(UInt64)
+    kids = child[:width]
+    inner = [int(c) for c in kids if c != EMPTY and not c & LEAF_BIT]
+    return tuple((dr.opaque(UInt32, c), root_words(q, box, child, width, UInt64, c)) for c in inner)
 
 
 def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:

@@ -51,6 +51,12 @@ def default_builder(config: Any = None) -> Builder:
     return lambda positions, indices: build(positions, indices, config)
 
 
+def _words_as_mi(words: tuple) -> tuple:
+    """``wide.root_words``'s (record, planes, references) as the current variant's types."""
+    u64 = dr.uint64_array_t(mi.Float)
+    return tuple(tuple(map(t, g)) for t, g in zip((u64, u64, mi.UInt32), words, strict=True))
+
+
 def _as_mi(bvh: Bvh | WideBvh) -> Bvh | WideBvh:
     """The BVH with its arrays as the current variant's (AD) types: converted once here,
     not on every query inside the render loop."""
@@ -64,9 +70,8 @@ def _as_mi(bvh: Bvh | WideBvh) -> Bvh | WideBvh:
             node_child=mi.UInt32(bvh.node_child),
             tri=u64(bvh.tri),
             ref_tri=mi.UInt32(bvh.ref_tri),
-            root=tuple(
-                tuple(map(t, g)) for t, g in zip((u64, u64, mi.UInt32), bvh.root, strict=True)
-            ),
+            root=_words_as_mi(bvh.root),
+            level1=tuple((mi.UInt32(i), _words_as_mi(r)) for i, r in bvh.level1),
         )
     return dataclasses.replace(
         bvh,

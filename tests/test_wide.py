@@ -7,11 +7,12 @@ import dataclasses
 import drjit as dr
 import numpy as np
 import pytest
-from drjit.llvm import Array3f, Bool, Float
+from drjit.llvm import Array3f, Bool, Float, UInt32
 from oracle_bvh import brute_force, median_split_bvh
 from oracles import quantise
 from test_traverse import _near_tie, _prims, occluded, random_rays, soup, trace, uv_sphere
 from trbvh.drjit_kernels import persistent, traverse, wide
+from trbvh.drjit_kernels.build import build
 from trbvh.drjit_kernels.layout import LEAF_BIT
 
 CASES = [pytest.param(w, q, id=f"w{w}{'q' if q else ''}") for w, q in
@@ -318,36 +319,84 @@ def test_combined_step_orders_take_the_same_steps(monkeypatch):
         assert np.array_equal(a, b, equal_nan=True)
 
 
+def _floored_soup(rng, n: int) -> tuple:
+    """``soup`` and two large triangles across it, which the TRBVH build puts in a leaf
+    child of the root, beside inner ones."""
+    pos, idx = soup(rng, n)
+    m = len(pos)
+    big = np.float32([[-3, -3, -3], [3, -3, 3], [3, 3, -3], [-3, 3, 3], [3, 3, 3], [-3, -3, 3]])
+    more = np.array([[m, m + 1, m + 2], [m + 3, m + 4, m + 5]], idx.dtype)
+    return np.concatenate([pos, big]), np.concatenate([idx, more])
+
+
 @pytest.mark.parametrize("n_rays", [1, 37, 5000])
-def test_root_visit_with_broadcast_loads_matches(n_rays, monkeypatch):
-    """The ``root=broadcast`` switch (the root's words read once per tree) gives the
+@pytest.mark.parametrize("width,quantised", [(4, True), (4, False), (8, True)])
+@pytest.mark.parametrize("floor", [False, True])
+def test_root_visit_with_broadcast_loads_matches(n_rays, width, quantised, floor, monkeypatch):
+    """The ``root=broadcast`` switch (the root's words read once per tree) and the
+    depth-1 visit (``level1=select``, its children's words picked by selects) give the
     same hits and counters as visiting the root like any node, also with invalid and
-    inactive lanes (their packets take both branches of the root step)."""
+    inactive lanes (their packets take both branches of the root step). ``floor``: the
+    root has a leaf child too, so lanes reach a depth-1 node (popped) with its
+    triangles still to test, which the depth-1 visit must leave to the triangle loop."""
     rng = np.random.default_rng(n_rays + 1)
-    pos, idx = soup(rng, 600)
-    wb = wide.collapse(median_split_bvh(pos, idx), 4)
+    if floor:
+        bvh = build(*_floored_soup(rng, 600))
+    else:
+        bvh = median_split_bvh(*soup(rng, 600))
+    wb = wide.collapse(bvh, width, quantised=quantised)
+    kids = wb.node_child.numpy()[:width]
+    leafy = any(c & LEAF_BIT and c != wide.EMPTY for c in kids)
+    assert len(wb.level1) >= 2 and leafy == floor
     rays, active = _persistent_case(rng, n_rays)
     out = {}
-    for root in ("gather", "broadcast"):
-        _opts(monkeypatch, root=root, persistent="0")
+    for root, level1 in (("gather", "gather"), ("broadcast", "gather"), ("broadcast", "select")):
+        _opts(monkeypatch, root=root, level1=level1, persistent="0")
         o = Array3f(*(Float(rays[:, k]) for k in range(3)))
         d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
         args = (wb, o, d, Float(rays[:, 6]), Float(rays[:, 7]))
         h = traverse.intersect(*args, counters=True, active=Bool(active))
         occ, nodes, tris = traverse.occluded(*args, counters=True, active=Bool(active))
-        out[root] = [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "nodes", "tris")]
-        out[root] += [occ.numpy(), nodes.numpy(), tris.numpy()]
-    for a, b in zip(out["gather"], out["broadcast"], strict=True):
-        assert np.array_equal(a, b, equal_nan=True)
+        row = [getattr(h, f).numpy() for f in ("t", "prim", "u", "v", "nodes", "tris")]
+        out[root, level1] = row + [occ.numpy(), nodes.numpy(), tris.numpy()]
+    want = out.pop(("gather", "gather"))
+    for got in out.values():
+        for a, b in zip(want, got, strict=True):
+            assert np.array_equal(a, b, equal_nan=True)
 
 
-@pytest.mark.parametrize("root", ["gather", "broadcast"])
 @pytest.mark.parametrize("quantised", [False, True])
-def test_replays_keep_their_own_tree(root, quantised, monkeypatch):
+def test_level1_pick_reads_each_lanes_node(quantised):
+    """``_Root.pick``: per lane, the words of its depth-1 node (``WideBvh.level1``), as a
+    gather of the node's record, planes and child references would read them."""
+    rng = np.random.default_rng(5)
+    pos, idx = soup(rng, 600)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=quantised)
+    nodes = np.array([int(i.numpy()[0]) for i, _ in wb.level1])
+    kids = wb.node_child.numpy()[:4]
+    assert sorted(nodes) == sorted(int(c) for c in kids if c < traverse.LEAF_BIT)
+    T = traverse._wide_types(wb, [Float(0.0)])
+    level1 = [(T.UInt32(i), traverse._Root.of(T, r)) for i, r in wb.level1]
+    cur = rng.choice(nodes, 40)
+    top = traverse._Root.pick(level1, UInt32(cur))
+    qw = wide.q_words(4)
+    fields = {"box": (wb.node_box, 12), "kids": (wb.node_child, 4)}
+    if quantised:
+        fields["q"] = (wb.node_q, qw)
+    for name, (arr, size) in fields.items():
+        got = np.stack([w.numpy() for w in getattr(top, name)], 1)
+        assert np.array_equal(got, arr.numpy().reshape(-1, size)[cur]), name
+
+
+@pytest.mark.parametrize("root,level1", [("gather", "gather"), ("broadcast", "gather"),
+                                         ("broadcast", "select")])  # fmt: skip
+@pytest.mark.parametrize("quantised", [False, True])
+def test_replays_keep_their_own_tree(root, level1, quantised, monkeypatch):
     """Evaluated (replayed) queries, call after call, on two trees of the same sizes (one
     recording serves both): the answers of the first, traced calls, and the trees' arrays
     left as they were. With the root's words read once per tree (``WideBvh.root``,
-    ``root=broadcast``) too. A bug: ``child64`` was made from a view of ``node_child``'s
+    ``root=broadcast``) and its inner children's (``WideBvh.level1``, ``level1=select``)
+    too. A bug: ``child64`` was made from a view of ``node_child``'s
     numpy buffer, the two arrays shared memory, and a replay rebound ``node_child`` to
     ``child64`` (half its width: ``MIN_NODES`` rules then read half the nodes)."""
 
@@ -365,7 +414,7 @@ def test_replays_keep_their_own_tree(root, quantised, monkeypatch):
     _opts(monkeypatch, persistent="0", packets="0", occluders="0")
     want = [[_query(wb, rays, active, a) for a in (False, True)] for wb in trees]
     before = [(wb.node_child.index, wb.child64.index) for wb in trees]
-    _opts(monkeypatch, root=root)
+    _opts(monkeypatch, root=root, level1=level1)
     for _ in range(3):
         for wb, exp in zip(trees, want, strict=True):
             got = [_query(wb, rays, active, a) for a in (False, True)]
@@ -373,7 +422,8 @@ def test_replays_keep_their_own_tree(root, quantised, monkeypatch):
                 assert np.array_equal(a, b, equal_nan=True)
     assert [(wb.node_child.index, wb.child64.index) for wb in trees] == before
     assert quantised == bool(trees[0].root[0]) and len(trees[0].root[2]) == 4
-    bare = dataclasses.replace(trees[0], root=((), (), ()))  # no root words: like any node
+    assert len(trees[0].level1) >= 2
+    bare = dataclasses.replace(trees[0], root=((), (), ()), level1=())  # like any node
     got = [_query(bare, rays, active, a) for a in (False, True)]
     for a, b in zip(got[0] + [got[1]], want[0][0] + [want[0][1]], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
