@@ -320,11 +320,12 @@ def test_combined_step_orders_take_the_same_steps(monkeypatch):
 
 
 def _floored_soup(rng, n: int) -> tuple:
-    """``soup`` and two large triangles across it, which the TRBVH build puts in a leaf
-    child of the root, beside inner ones."""
+    """``soup`` and two large triangles, which the TRBVH build puts in a leaf child of the
+    root, beside inner ones: one across the soup, one in front of part of it, so the
+    leaf holds the closest hit of some rays."""
     pos, idx = soup(rng, n)
     m = len(pos)
-    big = np.float32([[-3, -3, -3], [3, -3, 3], [3, 3, -3], [-3, 3, 3], [3, 3, 3], [-3, -3, 3]])
+    big = np.float32([[-3, -3, -3], [3, -3, 3], [3, 3, -3], [-3, -3, -2], [3, -3, -2], [3, 3, -2]])
     more = np.array([[m, m + 1, m + 2], [m + 3, m + 4, m + 5]], idx.dtype)
     return np.concatenate([pos, big]), np.concatenate([idx, more])
 
