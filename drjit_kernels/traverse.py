@@ -923,7 +923,7 @@ def _words(T: _Types, arr, size: int, node, field: str, active) -> Callable:
 
 @dataclass
 class _Root:
-    """The words of wide node 0 that a root visit reads (``wide.root_words``), each a
+    """The words of wide node 0 that a root visit reads (``wide.node_words``), each a
     width-1 array of the loop's types: ``q`` the 8-bit record, ``box`` the float planes,
     ``kids`` the ``W`` child references."""
 
@@ -933,7 +933,7 @@ class _Root:
 
     @staticmethod
     def of(T: _Types, words: tuple) -> _Root:
-        """From ``wide.root_words``'s (record, planes, references)."""
+        """From ``wide.node_words``'s (record, planes, references)."""
         q, box, kids = words
         return _Root(tuple(map(T.UInt64, q)), tuple(map(T.UInt64, box)), tuple(map(T.UInt32, kids)))
 
@@ -1236,7 +1236,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     that packets skip once past it; ``st`` as in ``_leaf_rounds``, updated in place.
 
     Why a step of its own: every lane of a packet starts at the root, so its words can
-    be width-1 arrays read once per tree (``wide.root_words``), which a loop reads with
+    be width-1 arrays read once per tree (``wide.node_words``), which a loop reads with
     broadcast loads instead of 16-lane gathers. Camera rays, any hit, kernel times
     (``trbvh bench-levers SCENE "" root=gather --sets primary --repeat 11 --clock
     kernels``): museum-composite (one node and 0.9 triangles a ray) 6.7 -> 5.1 ms, the

@@ -74,7 +74,7 @@ class WideBvh:
     bounds_lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
     bounds_hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
     report: dict = field(default_factory=dict)
-    # Node 0's words as width-1 arrays (``root_words``): (8-bit record, float planes,
+    # Node 0's words as width-1 arrays (``node_words``): (8-bit record, float planes,
     # child references), read by a root visit (``traverse._root_visit``).
     root: tuple = ((), (), ())
     # The root's inner children's words (``level1_words``), read by a depth-1 visit
@@ -177,7 +177,7 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     q = quantise_dr(boxes, child.reshape(-1, width) != EMPTY, UInt64) if quantised else None
     box_words = planes.reshape(len(planes), -1).view(np.uint64)
     return WideBvh(
-        root=root_words(q, box_words, child, width, UInt64),
+        root=node_words(q, box_words, child, width, UInt64, 0),
         level1=level1_words(q, box_words, child, width, UInt64),
         node_q=q,
         # A copy: made on a view of node_child's buffer (and so, presumably, sharing its
@@ -196,12 +196,12 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     )
 
 
-def root_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type,
-               node: int = 0) -> tuple:  # fmt: skip
-    """``WideBvh.root`` of a tree: the 8-bit record of wide ``node`` (``q_words`` words
-    of ``q``, none without 8-bit nodes), its float planes (row ``node`` of ``box``,
-    ``3 W`` words a node) and its child references (of ``child``, ``W`` a node), each
-    word its own width-1 array.
+def node_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type,
+               node: int) -> tuple:  # fmt: skip
+    """The words of wide ``node`` as ``WideBvh.root`` (node 0) and ``level1`` hold them:
+    its 8-bit record (``q_words`` words of ``q``, none without 8-bit nodes), its float
+    planes (row ``node`` of ``box``, ``3 W`` words a node) and its child references (of
+    ``child``, ``W`` a node), each word its own width-1 array.
 
     Why (``traverse._root_visit``): a loop reads a width-1 array with one broadcast load
     where a node read is a 16-lane gather per word, and Dr.Jit's own broadcast of a
@@ -224,13 +224,13 @@ def root_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: t
 
 def level1_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type) -> tuple:
     """``WideBvh.level1``: (index, record) of each inner child of the root, ``index`` a
-    width-1 UInt32 and ``record`` its words as ``root_words`` gives them. A visit of a
+    width-1 UInt32 and ``record`` its words (``node_words``). A visit of a
     depth-1 node picks its words among these by selects (``traverse._level1_visit``):
     right after the root, the lanes of a packet sit at one of at most ``W`` nodes."""
     UInt32 = dr.uint32_array_t(UInt64)
     kids = child[:width]
     inner = [int(c) for c in kids if c != EMPTY and not c & LEAF_BIT]
-    return tuple((dr.opaque(UInt32, c), root_words(q, box, child, width, UInt64, c)) for c in inner)
+    return tuple((dr.opaque(UInt32, c), node_words(q, box, child, width, UInt64, c)) for c in inner)
 
 
 def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:
