@@ -923,7 +923,7 @@ def _words(T: _Types, arr, size: int, node, field: str, active) -> Callable:
 
 @dataclass
 class _Root:
-    """The words of wide node 0 that a root visit reads (``wide.node_words``), each a
+    """The words of wide node 0 that a root visit reads (``wide.top_words``), each a
     width-1 array of the loop's types: ``q`` the 8-bit record, ``box`` the float planes,
     ``kids`` the ``W`` child references."""
 
@@ -933,7 +933,7 @@ class _Root:
 
     @staticmethod
     def of(T: _Types, words: tuple) -> _Root:
-        """From ``wide.node_words``'s (record, planes, references)."""
+        """From ``wide.top_words``'s (record, planes, references)."""
         q, box, kids = words
         return _Root(tuple(map(T.UInt64, q)), tuple(map(T.UInt64, box)), tuple(map(T.UInt32, kids)))
 
@@ -1236,7 +1236,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     that packets skip once past it; ``st`` as in ``_leaf_rounds``, updated in place.
 
     Why a step of its own: every lane of a packet starts at the root, so its words can
-    be width-1 arrays read once per tree (``wide.node_words``), which a loop reads with
+    be width-1 arrays read once per tree (``wide.top_words``), which a loop reads with
     broadcast loads instead of 16-lane gathers. Camera rays, any hit, kernel times
     (``trbvh bench-levers SCENE "" root=gather --sets primary --repeat 11 --clock
     kernels``): museum-composite (one node and 0.9 triangles a ray) 6.7 -> 5.1 ms, the
@@ -1244,20 +1244,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     (README lever table). The switch's first form gathered the words at a literal
     address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
     replayed, it changed nothing, and it was off by default."""
-    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
-
-    def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
-        s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, cur == 0, top=wd.root)
-        return (*s, ni + 1 if counters else ni)
-
-    def skip(cur, sp, stack, tc, te, t, nn, nb, ni):
-        return cur, sp, stack, tc, te, t, nn, nb, ni
-
-    cur, sp, stack, tc, te, t, nn, nb, ni = dr.if_stmt(
-        (cur, sp, stack, tc, te, t, nn, nb, ni), cur == 0, visit, skip, label="trbvh_root"
-    )
-    st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
+    _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root")
 
 
 def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, any_hit: bool,
@@ -1270,22 +1257,31 @@ def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, any_hit: bool,
     root's at most ``W`` inner children, so the words of its node can be picked among
     theirs (``WideBvh.level1``, width-1 arrays) by selects, where a node read is a
     16-lane gather per word."""
-    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
+    cur, tc, te, ref = st[0], st[3], st[4], st[6]
     at1 = cur == wd.level1[0][0]
     for i, _ in wd.level1[1:]:
         at1 |= cur == i
     on = _unhit(at1 & (tc >= te), ref, any_hit)
+    _top_visit(T, wd, ray, st, counters, on, lambda cur: _Root.pick(wd.level1, cur), "trbvh_level1")
+
+
+def _top_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, on, top: Callable,
+               label: str) -> None:  # fmt: skip
+    """The node step of lanes ``on`` with their node's words ``top(cur)`` (a ``_Root``),
+    in a symbolic ``if`` that packets skip when no lane is on (``_root_visit``,
+    ``_level1_visit``); ``st`` as in ``_leaf_rounds``, updated in place."""
+    cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
 
     def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
         s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, on, top=_Root.pick(wd.level1, cur))
+        _node_step(T, wd, ray, s, counters, on, top=top(cur))
         return (*s, ni + 1 if counters else ni)
 
     def skip(cur, sp, stack, tc, te, t, nn, nb, ni):
         return cur, sp, stack, tc, te, t, nn, nb, ni
 
     cur, sp, stack, tc, te, t, nn, nb, ni = dr.if_stmt(
-        (cur, sp, stack, tc, te, t, nn, nb, ni), on, visit, skip, label="trbvh_level1"
+        (cur, sp, stack, tc, te, t, nn, nb, ni), on, visit, skip, label=label
     )
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 

@@ -74,10 +74,10 @@ class WideBvh:
     bounds_lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
     bounds_hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
     report: dict = field(default_factory=dict)
-    # Node 0's words as width-1 arrays (``node_words``): (8-bit record, float planes,
+    # Node 0's words as width-1 arrays (``top_words``): (8-bit record, float planes,
     # child references), read by a root visit (``traverse._root_visit``).
     root: tuple = ((), (), ())
-    # The root's inner children's words (``level1_words``), read by a depth-1 visit
+    # The root's inner children's words (``top_words``), read by a depth-1 visit
     # (``traverse._level1_visit``): ((index, (record, planes, references)), ...).
     level1: tuple = ()
 
@@ -175,10 +175,11 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     UInt32 = dr.uint32_array_t(type(bvh.node_bounds))
     UInt64 = dr.uint64_array_t(type(bvh.node_bounds))
     q = quantise_dr(boxes, child.reshape(-1, width) != EMPTY, UInt64) if quantised else None
-    box_words = planes.reshape(len(planes), -1).view(np.uint64)
+    root, level1 = top_words(q, planes.reshape(len(planes), -1).view(np.uint64), child, width,
+                             UInt64)  # fmt: skip
     return WideBvh(
-        root=node_words(q, box_words, child, width, UInt64, 0),
-        level1=level1_words(q, box_words, child, width, UInt64),
+        root=root,
+        level1=level1,
         node_q=q,
         # A copy: made on a view of node_child's buffer (and so, presumably, sharing its
         # memory), a frozen replay rebound node_child to it (test_replays_keep_their_own_tree).
@@ -196,41 +197,39 @@ def collapse(bvh: Bvh, width: int = 4, quantised: bool = False) -> WideBvh:
     )
 
 
-def node_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type,
-               node: int) -> tuple:  # fmt: skip
-    """The words of wide ``node`` as ``WideBvh.root`` (node 0) and ``level1`` hold them:
-    its 8-bit record (``q_words`` words of ``q``, none without 8-bit nodes), its float
-    planes (row ``node`` of ``box``, ``3 W`` words a node) and its child references (of
-    ``child``, ``W`` a node), each word its own width-1 array.
+def top_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type) -> tuple:
+    """(``WideBvh.root``, ``WideBvh.level1``) of a tree: the words of node 0, then
+    (index, words) of each inner child of the root, a node's words being its 8-bit
+    record (``q_words`` words of ``q``, none without 8-bit nodes), its float planes (row
+    of ``box``, ``3 W`` words a node) and its child references (of ``child``, ``W`` a
+    node), each word its own width-1 array; the 8-bit records of all of them read back
+    in one gather.
 
     Why (``traverse._root_visit``): a loop reads a width-1 array with one broadcast load
     where a node read is a 16-lane gather per word, and Dr.Jit's own broadcast of a
     gather at a literal address does not happen inside a ``dr.freeze`` recording, where
     every evaluated query runs. Read here once per tree, the words are a recording's
     inputs like the tree's arrays, and values, not literals (``dr.opaque``): one kernel
-    and one recording serve every tree."""
+    and one recording serve every tree. The depth-1 visit (``traverse._level1_visit``)
+    picks among its nodes' words by selects: right after the root, the lanes of a
+    packet sit at one of at most ``W`` nodes."""
     UInt32 = dr.uint32_array_t(UInt64)
-    qw = []
+    nodes = [0] + [int(c) for c in child[:width] if c != EMPTY and not c & LEAF_BIT]
+    qw = np.zeros((len(nodes), 0), np.uint64)
     if q is not None:
-        qw = np.asarray(
-            dr.gather(UInt64, q, dr.arange(UInt32, q_words(width)) + node * q_words(width))
+        n = q_words(width)
+        idx = (np.array(nodes, np.uint32)[:, None] * n + np.arange(n, dtype=np.uint32)).ravel()
+        qw = np.asarray(dr.gather(UInt64, q, UInt32(idx))).reshape(len(nodes), n)
+
+    def words(k: int, node: int) -> tuple:
+        return (
+            tuple(dr.opaque(UInt64, int(v)) for v in qw[k]),
+            tuple(dr.opaque(UInt64, int(v)) for v in box[node]),
+            tuple(dr.opaque(UInt32, int(v)) for v in child[node * width : (node + 1) * width]),
         )
-    return (
-        tuple(dr.opaque(UInt64, int(v)) for v in qw),
-        tuple(dr.opaque(UInt64, int(v)) for v in box[node]),
-        tuple(dr.opaque(UInt32, int(v)) for v in child[node * width : (node + 1) * width]),
-    )
 
-
-def level1_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: type) -> tuple:
-    """``WideBvh.level1``: (index, record) of each inner child of the root, ``index`` a
-    width-1 UInt32 and ``record`` its words (``node_words``). A visit of a
-    depth-1 node picks its words among these by selects (``traverse._level1_visit``):
-    right after the root, the lanes of a packet sit at one of at most ``W`` nodes."""
-    UInt32 = dr.uint32_array_t(UInt64)
-    kids = child[:width]
-    inner = [int(c) for c in kids if c != EMPTY and not c & LEAF_BIT]
-    return tuple((dr.opaque(UInt32, c), node_words(q, box, child, width, UInt64, c)) for c in inner)
+    level1 = tuple((dr.opaque(UInt32, c), words(k, c)) for k, c in enumerate(nodes) if k)
+    return words(0, 0), level1
 
 
 def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:

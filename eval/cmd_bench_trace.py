@@ -268,11 +268,13 @@ def gather_ns(repeat: int = 3) -> float:
     return 1e9 * best / (lanes * steps * 12)
 
 
-def node_words(width: int, loop: str) -> int:
+def visit_words(width: int, loop: str) -> int:
     """64-bit words a node visit of ``loop`` (a loop name of ``_loops``) reads: 8-bit
     nodes where the loop reads them and the width has them (``traverse.reads_8bit``,
     ``wide.q_words``), else ``3 * width`` words of float planes (each axis's near and far
-    planes); all loops ``width / 2`` words of child references."""
+    planes); all loops ``width / 2`` words of child references. The plain loop's root and
+    depth-1 visits read theirs from width-1 arrays (``wide.top_words``), no gather; they
+    count as gathers here, so on its rows the bound is, if anything, low."""
     from trbvh.drjit_kernels import traverse, wide
 
     q = traverse.reads_8bit(loop == "persistent") and wide.quantisable(width)
@@ -281,7 +283,7 @@ def node_words(width: int, loop: str) -> int:
 
 def add_bounds(rows: list[dict], ns: float, width: int) -> None:
     """Add to each row the Mrays/s that the per-lane gathers alone would allow (``ns``
-    per lane gather, no arithmetic, no stack): a node visit reads ``node_words`` 64-bit
+    per lane gather, no arithmetic, no stack): a node visit reads ``visit_words`` 64-bit
     words (8-bit nodes or float planes; the counts are the plain loop's, on the nodes it
     reads under the same switch), a triangle test 5 words. Where this bound is below half of
     Mitsuba's rays/s, the 0.5x target is out of reach for a traversal that fetches node
@@ -291,7 +293,7 @@ def add_bounds(rows: list[dict], ns: float, width: int) -> None:
         if "nodes" not in r:
             continue
         loops = r.get("loop", "plain / plain").split(" / ")
-        per_c, per_a = (node_words(width, loop) for loop in loops)
+        per_c, per_a = (visit_words(width, loop) for loop in loops)
         g_c = r["nodes"] * per_c + r["tris"] * per_tri
         g_a = r["any_nodes"] * per_a + r["any_tris"] * per_tri
         b_c, b_a = 1e3 / (g_c * ns), 1e3 / max(g_a * ns, 1e-9)

@@ -52,7 +52,7 @@ def default_builder(config: Any = None) -> Builder:
 
 
 def _words_as_mi(words: tuple) -> tuple:
-    """``wide.node_words``'s (record, planes, references) as the current variant's types."""
+    """``wide.top_words``'s (record, planes, references) as the current variant's types."""
     u64 = dr.uint64_array_t(mi.Float)
     return tuple(tuple(map(t, g)) for t, g in zip((u64, u64, mi.UInt32), words, strict=True))
 

@@ -357,19 +357,19 @@ def test_gather_bound_counts_the_node_layout_each_loop_reads(monkeypatch):
     node), the other loops the float planes (14); "1" (the default) makes every loop
     read 8-bit ones."""
     from trbvh.drjit_kernels import traverse
-    from trbvh.eval.cmd_bench_trace import add_bounds, node_words
+    from trbvh.eval.cmd_bench_trace import add_bounds, visit_words
 
-    assert node_words(4, "plain") == 7  # the default
+    assert visit_words(4, "plain") == 7  # the default
     monkeypatch.setitem(traverse.OPTS, "quantised", "auto")
 
-    assert [node_words(4, x) for x in ("persistent", "plain", "packets of 2")] == [7, 14, 14]
-    assert node_words(8, "persistent") == 12 and node_words(2, "persistent") == 7
+    assert [visit_words(4, x) for x in ("persistent", "plain", "packets of 2")] == [7, 14, 14]
+    assert visit_words(8, "persistent") == 12 and visit_words(2, "persistent") == 7
     row = {"nodes": 10.0, "tris": 4.0, "any_nodes": 5.0, "any_tris": 2.0, "mrays_mi_c": 1.0,
            "mrays_mi_a": 1.0, "loop": "persistent / shared occluders"}  # fmt: skip
     add_bounds([row], 0.25, 4)
     assert row["gathers_c"] == 7 * 10 + 5 * 4 and row["gathers_a"] == 14 * 5 + 5 * 2
     monkeypatch.setitem(traverse.OPTS, "quantised", "0")
-    assert node_words(4, "persistent") == 14
+    assert visit_words(4, "persistent") == 14
 
 
 def test_bench_trace_cli_rows(capsys):
