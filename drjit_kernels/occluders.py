@@ -17,7 +17,9 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
    ``_level``); the first four on every ray, the others on the rays still undecided,
    compacted (``_popular_phases``: a packet ran as many tests as its slowest lane);
 3. only the rays that no test hits, on any level, are traced in full, compacted, in one
-   call: two traced loops per query, whatever the depth.
+   call: two traced loops per query, whatever the depth; in a coherent batch (camera
+   rays) every fourth of them first, the others testing those leaders' occluders
+   (``_rest_refs``: they come in runs of neighbouring pixels), and then the rest.
 
 The answer (occluded or not) is exactly the full traversal's: a test that hits is a hit
 of the ray (the same watertight test the traversal uses, on the whole triangle, within
@@ -61,6 +63,7 @@ MIN_SAMPLE = 256  # "auto": the bottom level (the cost model samples it) has at 
 COST_SAMPLE = 1024  # rays of the bottom level traced with counters, at most (_traversal_ns)
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
 POPULAR_SAMPLE = 1 << 14  # leaders whose occluders are counted for the popular set
+REST_MIN = 1 << 12  # undecided rays that take leaders of their own (``_rest_refs``)
 
 
 def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None = None) -> int:
@@ -123,7 +126,34 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
         popular = None  # the sample's set serves the level above it only
     rest = dr.compress(ok & (ref == NONE))
     if dr.width(rest):
-        dr.scatter(ref, trace(*tv._gather_rays(rest, o, d, tmin, tmax, active)), rest)
+        sub = tv._gather_rays(rest, o, d, tmin, tmax, active)
+        dr.scatter(ref, _rest_refs(T, wb, sub, coherent, trace), rest)
+    return ref
+
+
+def _rest_refs(T, wb, rays: tuple, coherent: bool, trace: Callable):
+    """The references of ``rays``, the batch's rays that no level decided: traced in
+    full, but in a coherent batch with leaders of their own first (``OPTS["occ_rest"]``,
+    the leaders' stride; "0": off), every ``k``-th ray traced and the others testing the
+    occluders of the two around them (``_level``, no popular ones), where there are at
+    least ``REST_MIN`` of them.
+
+    Why: the undecided rays of camera rays come in runs of neighbouring pixels (the gap
+    between consecutive ones is 1 pixel at the 10th to 90th percentile on conference
+    and kitchen), a surface that neither leader 8 pixels away hit, so a leader every
+    ``k`` of them sees what its neighbours see: with ``k`` = 2 / 4 the neighbours'
+    occluders decided 59% / 30% of the others on conference, 76% / 69% on kitchen (a
+    one-off count, float64 tests of the fully traced rays' occluders)."""
+    k = int(tv.OPTS["occ_rest"])
+    n = dr.width(rays[:4])
+    if not coherent or k < 2 or n < REST_MIN:
+        return trace(*rays)
+    lead = tv._gather_rays(dr.arange(T.UInt32, -(-n // k)) * k, *rays)
+    ref, ok = _level(T, wb, rays, trace(*lead), k, popular_tests=False)
+    # The leaders were traced: NONE is their answer (no occluder), not an undecided one.
+    left = dr.compress(ok & (ref == NONE) & (dr.arange(T.UInt32, n) % k != 0))
+    if dr.width(left):
+        dr.scatter(ref, trace(*tv._gather_rays(left, *rays)), left)
     return ref
 
 

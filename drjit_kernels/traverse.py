@@ -106,7 +106,9 @@ STACK_SIZE = 128
 # tests' phases, ":"-separated, each phase after the first on the rays still undecided,
 # compacted (``occluders._popular_phases``; "16": one phase); occ_bottom: the loop of
 # the shared occluders' bottom level (leaders ``stride**L`` rays apart), "spread" (the
-# one for incoherent rays) or "batch" (the one the batch's coherence picks).
+# one for incoherent rays) or "batch" (the one the batch's coherence picks); occ_rest:
+# the stride of the leaders that a coherent batch's undecided rays take before they
+# are traced ("0": none, ``occluders._rest_refs``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -131,6 +133,7 @@ OPTS = {
     "occ_popular": "upper",
     "occ_phases": "4:16",
     "occ_bottom": "spread",
+    "occ_rest": "4",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)

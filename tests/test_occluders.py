@@ -313,3 +313,35 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
     loops.clear()
     assert occluders.takes_passes(wb, o, d, t0, t1, 8)
     assert loops == [("plain", 512), (bottom, 512)]
+
+
+@pytest.mark.parametrize("coherence", [1.0, 0.0])
+@pytest.mark.parametrize("k", ["4", "2", "0"])
+def test_undecided_rays_of_coherent_batches_take_leaders_of_their_own(k, coherence, monkeypatch):
+    """``occ_rest=K``: in a coherent batch the rays no level decided trace every K-th of
+    them first, the others test those leaders' occluders, and only the rest are traced:
+    fewer rays traced than were undecided. Incoherent batches, and "0", trace the
+    undecided rays in one call. The answer is the per-ray loop's either way."""
+    wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 15)
+    monkeypatch.setattr(occluders, "REST_MIN", 16)
+    _opts(monkeypatch, occ_rest=k)
+    traced = []
+
+    def trace(o, d, tmin, tmax, active, spread=False):
+        traced.append(len(tmax))
+        return traverse._occluded_refs(wb, o, d, tmin, tmax, False, active, False)[0]
+
+    calls = []
+    rest_refs = occluders._rest_refs
+    monkeypatch.setattr(occluders, "_rest_refs", lambda T, wb, rays, *a: calls.append(
+        len(rays[3])) or rest_refs(T, wb, rays, *a))  # fmt: skip
+    ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
+    assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+    (undecided,) = calls
+    assert undecided >= 16  # enough rays for leaders of their own
+    after = traced[1:]  # the bottom level (512 leaders) first
+    if coherence < traverse.COHERENT or k == "0":
+        assert after == [undecided]
+    else:
+        lead = -(-undecided // int(k))
+        assert after[0] == lead and sum(after) < undecided
