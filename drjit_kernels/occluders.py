@@ -15,7 +15,7 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
    most popular first, in a loop that a packet leaves once its lanes are decided (not
    on the top level of a coherent batch, whose leaders are its rays' near neighbours:
    ``_level``); the first four on every ray, the others on the rays still undecided,
-   compacted (``_popular_phases``: a packet ran as many tests as its slowest lane);
+   compacted (``_later_phases``: a packet ran as many tests as its slowest lane);
 3. only the rays that no test hits, on any level, are traced in full, compacted, in one
    call: two traced loops per query, whatever the depth; in a coherent batch (camera
    rays) every fourth of them first, the others testing those leaders' occluders
@@ -225,9 +225,8 @@ def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
     turns down on the count, the decision was 14% of the query (kernel history). The
     bottom level itself is traced only once the count has not turned the passes down."""
     _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
-    w = _traceable(
-        T, _rays(T, wb, *rays)[2], dr.minimum(nodes, 0x7F) | (dr.minimum(tris, 0xFF) << 7)
-    )
+    ok = _rays(T, tv.adaptive_scaling(wb), *rays)[2]
+    w = _traceable(T, ok, dr.minimum(nodes, 0x7F) | (dr.minimum(tris, 0xFF) << 7))
     if not len(w):
         return None
     return UNIT_NS[coherent] * float(NODE_TESTS * (w & 0x7F).mean() + (w >> 7).mean())
@@ -252,7 +251,7 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None
     ``stride``-th ray is a leader with reference ``lref`` (NONE where undecided): the
     followers test their two leaders' occluders, then, with ``popular_tests``, the
     popular ones (``popular``, or ``_popular`` of ``lref``), in phases where ``phased``
-    (``_popular_phases``; the caller passes it for incoherent batches: on camera rays
+    (``_later_phases``; the caller passes it for incoherent batches: on camera rays
     the neighbours decide most, and the compaction cost conference 17-20 ms -> 19-24,
     bench-levers); NONE where none hits.
 
@@ -261,33 +260,70 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None
     popular ones decided 0.2% (conference) and 1.7% (kitchen) of the followers, while
     every packet holding one such ray ran all ``POPULAR`` tests (one-off count; README
     lever table for the times)."""
+    pop = (popular or _popular(T, wb, lref)) if popular_tests else None
+    ends = [int(x) for x in tv.OPTS["occ_phases"].split(":")] if phased else [POPULAR]
+    ref, ok = _first_tests(T, wb, rays, lref, stride, pop, ends[0])
+    if pop is not None:
+        follower = dr.arange(T.UInt32, dr.width(ok)) % stride != 0
+        ref = _later_phases(T, wb, rays, ok, ref, pop, follower, ends)
+    return ref, ok
+
+
+def _first_tests(T, wb, rays: tuple, lref, stride: int, pop: Popular | None, stop: int):
+    """``_tests``, replayed from a ``dr.freeze`` recording where the query is
+    (``traverse._replays``). Why: traced, a level's tests took 0.3-0.5 ms of Python while
+    both cores waited (conference camera rays, any hit: three levels a query, a one-off
+    timing). The recording is keyed on the widths (the tests make arrays of the level's
+    width) and on the options."""
+    pw = () if pop is None else (pop.tri, pop.ref, pop.count)
+    args = (stride, stop, tv.adaptive_scaling(wb))
+    if not (tv._replays(*rays[:4]) and dr.is_array_v(rays[0][0])):
+        return _tests(T, args, wb.tri, rays, lref, pop)
+    key = (*args, tuple(tv.OPTS.items()), dr.width(rays[:4]), dr.width(lref))
+    out = tv._frozen(_tests_replayed)(key, wb.tri, rays, lref, pw)
+    return out["ref"], out["ok"]
+
+
+def _tests_replayed(key: tuple, tri, rays: tuple, lref, pw: tuple) -> dict:
+    """The body ``_first_tests`` records (its arrays by name)."""
+    T = tv._wide_types(None, rays[0])
+    ref, ok = _tests(T, key[:3], tri, rays, lref, Popular(*pw, None) if pw else None)
+    return {"ref": ref, "ok": ok}
+
+
+def _tests(T, args: tuple, tri, rays: tuple, lref, pop: Popular | None) -> tuple:
+    """(references, traceable lanes) of ``rays`` after the first tests of ``_level``:
+    the followers' two leaders' occluders, then the popular ones ``pop`` (where given)
+    before ``stop``; the leaders' references ``lref`` written in at their places.
+    ``args``: (stride, stop, the tree's adaptive scaling)."""
+    stride, stop, adaptive = args
     n = dr.width(rays[:4])
     idx = dr.arange(T.UInt32, n)
-    ray, t1, ok = _rays(T, wb, *rays)
+    ray, t1, ok = _rays(T, adaptive, *rays)
     own = idx // stride
     last = dr.width(lref) - 1
     nbrs = [dr.gather(T.UInt32, lref, j) for j in (own, dr.minimum(own + 1, last))]
-    ref = _test_refs(T, wb, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
-    if popular_tests:
-        pop = popular or _popular(T, wb, lref)
-        follower = idx % stride != 0
-        ref = _popular_phases(T, wb, rays, (ray, t1, ok), ref, pop, follower, phased)
+    ref = _test_refs(T, tri, ray, t1, ok, dr.full(T.UInt32, NONE, n), nbrs)
+    if pop is not None:
+        _, ref = _test_popular(T, ray, t1, ok, ref, pop, 0, stop)
     dr.scatter(ref, lref, dr.arange(T.UInt32, dr.width(lref)) * stride)
     return ref, ok
 
 
-def _rays(T, wb, o, d, tmin, tmax, active) -> tuple:
-    """(``traverse._Ray``, tmax as a full Float, the traceable lanes)."""
-    ray = tv._Ray(T, o, d, tmin, adaptive=tv.adaptive_scaling(wb))
+def _rays(T, adaptive: bool, o, d, tmin, tmax, active) -> tuple:
+    """(``traverse._Ray``, tmax as a full Float, the traceable lanes); ``adaptive``:
+    ``traverse.adaptive_scaling`` of the tree."""
+    ray = tv._Ray(T, o, d, tmin, adaptive=adaptive)
     t1 = T.Float(tmax) + dr.zeros(T.Float, dr.width((o, d, tmin, tmax)))
     return ray, t1, tv._ray_ok(T, ray, d, t1, active)
 
 
-def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
+def _test_refs(T, tri, ray, t1, ok, ref, cands: list):
     """``ref`` with each candidate reference of ``cands`` tested, in order, where ``ok``
     and still NONE. Each test is a symbolic ``if``: a packet whose lanes are all decided
-    (or have no candidate) skips it (with a select, every packet paid every test)."""
-    tri = T.UInt64(wb.tri)
+    (or have no candidate) skips it (with a select, every packet paid every test).
+    ``tri``: ``WideBvh.tri``."""
+    tri = T.UInt64(tri)
 
     def test(ref, cand):
         hit, *_ = tv._wide_triangle(T, tri, ray, cand, t1, ok)
@@ -299,18 +335,15 @@ def _test_refs(T, wb, ray, t1, ok, ref, cands: list):
     return ref
 
 
-def _popular_phases(T, wb, rays: tuple, traced: tuple, ref, pop: Popular, follower,
-                    phased: bool = True):  # fmt: skip
+def _later_phases(T, wb, rays: tuple, ok, ref, pop: Popular, follower, ends: list):
     """``ref`` with the popular triangles ``pop`` tested (``_test_popular``) where still
-    NONE, in phases (``OPTS["occ_phases"]``: the ends of the phases' ranges of popular
-    ones; one phase unless ``phased``): the first on every ray (``traced``: ``_rays``
-    of ``rays``), each later one on the followers still undecided, compacted, so that a
-    packet runs the tests its lanes need, not the most any of them needs: on kitchen's
-    diffuse rays a packet ran 14.8 tests of the 16 where its rays needed 4.7 (one-off
-    count), and after the first four 38% of the rays are left undecided."""
-    ends = [int(x) for x in tv.OPTS["occ_phases"].split(":")] if phased else [POPULAR]
-    ray, t1, ok = traced
-    _, ref = _test_popular(T, ray, t1, ok, ref, pop, 0, ends[0])
+    NONE, in the phases after the first (``ends``: the ends of the phases' ranges of
+    popular ones, ``OPTS["occ_phases"]``; the first phase is ``_tests``'), each on the
+    followers still undecided, compacted, so that a packet runs the tests its lanes
+    need, not the most any of them needs: on kitchen's diffuse rays a packet ran 14.8
+    tests of the 16 where its rays needed 4.7 (one-off count), and after the first four
+    38% of the rays are left undecided. ``ok``: the traceable lanes."""
+    adaptive = tv.adaptive_scaling(wb)
     for a, b in zip(ends, ends[1:], strict=False):
         if a >= pop.n:  # no popular ones left to test
             break
@@ -318,7 +351,7 @@ def _popular_phases(T, wb, rays: tuple, traced: tuple, ref, pop: Popular, follow
         rest = dr.compress(ok & (ref == NONE) & follower)
         if not dr.width(rest):
             break
-        sray, st1, sok = _rays(T, wb, *tv._gather_rays(rest, *rays))
+        sray, st1, sok = _rays(T, adaptive, *tv._gather_rays(rest, *rays))
         none = dr.full(T.UInt32, NONE, dr.width(rest))
         _, sref = _test_popular(T, sray, st1, sok, none, pop, a, b)
         dr.scatter(ref, sref, rest, sref != NONE)
@@ -349,7 +382,7 @@ class Popular:
     tri: Any  # UInt64: 5 words each, in the layout of ``WideBvh.tri``
     ref: Any  # UInt32: the reference of each
     count: Any  # UInt32, opaque: a value, not a literal, so no count compiles a kernel
-    n: int  # the same count, on the host
+    n: int | None  # the same count, on the host (None inside a recording: not read there)
 
 
 def _popular(T, wb, lref) -> Popular:
@@ -401,7 +434,7 @@ def _worth_it(T, wb, rays: tuple, ref, full: float, stride: int, n: int):
     the share the shared occluders decide from the sample's popular ones tested on the
     sample. The neighbours' occluders, which a sample of far-apart rays cannot replay,
     only add to that share."""
-    ray, t1, ok = _rays(T, wb, *rays)
+    ray, t1, ok = _rays(T, tv.adaptive_scaling(wb), *rays)
     none = dr.full(T.UInt32, NONE, dr.width(ref))
     popular = _popular(T, wb, ref)
     tested, got = _test_popular(T, ray, t1, ok, none, popular)

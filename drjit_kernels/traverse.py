@@ -104,7 +104,7 @@ STACK_SIZE = 128
 # where shared occluders test the popular ones, "upper" (every level but the top one of
 # coherent batches, ``occluders._level``) or "all"; occ_phases: the ends of the popular
 # tests' phases, ":"-separated, each phase after the first on the rays still undecided,
-# compacted (``occluders._popular_phases``; "16": one phase); occ_bottom: the loop of
+# compacted (``occluders._later_phases``; "16": one phase); occ_bottom: the loop of
 # the shared occluders' bottom level (leaders ``stride**L`` rays apart), "spread" (the
 # one for incoherent rays) or "batch" (the one the batch's coherence picks); occ_rest:
 # the stride of the leaders that a coherent batch's undecided rays take before they

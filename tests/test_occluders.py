@@ -3,9 +3,10 @@ per-ray traversal, decided mostly without it, and the rule and cost model that p
 
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 import pytest
-from drjit.llvm import Array3f, Bool, Float
+from drjit.llvm import Array3f, Bool, Float, UInt32
 from test_traverse import random_rays, soup
 from test_wide import _camera_rays, _opts, _persistent_case
 from trbvh.drjit_kernels import occluders, persistent, traverse, wide
@@ -219,7 +220,7 @@ def _popular_calls(monkeypatch, seed: int, coherence: float, **opts) -> list:
         return test_popular(T, ray, t1, ok, ref, pop, start, stop)
 
     monkeypatch.setattr(occluders, "_test_popular", counted)
-    _opts(monkeypatch, **opts)
+    _opts(monkeypatch, freeze="0", **opts)  # traced: a replayed level calls no Python
     trace = lambda *a: traverse._occluded_refs(wb, *a[:4], False, a[4], False)[0]  # noqa: E731
     ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: coherence)
     assert ref is not None
@@ -345,3 +346,29 @@ def test_undecided_rays_of_coherent_batches_take_leaders_of_their_own(k, coheren
     else:
         lead = -(-undecided // int(k))
         assert after[0] == lead and sum(after) < undecided
+
+
+def test_replayed_level_tests_are_the_traced_ones(monkeypatch):
+    """A level's first tests replay a ``dr.freeze`` recording in evaluated queries
+    (``_first_tests``): the references equal the traced tests', popular ones included,
+    on a second tree and rays of the same widths (the recording's inputs, not its
+    first call's arrays) and on a second call."""
+    T = traverse._wide_types(None, _args(_camera_rays(8))[0])
+    trees = [_wall_scene(np.random.default_rng(s), 700) for s in (16, 17)]
+    for wb, seed in zip(trees, (16, 17), strict=True):
+        rng = np.random.default_rng(seed)
+        rays = _camera_rays(2048)
+        rays[:, :2] += rng.uniform(-0.2, 0.2, 2)  # another view of the same widths
+        o, d, t0, t1 = _args(rays)
+        level = (o, d, t0, t1, Bool(True))
+        leaders = traverse._gather_rays(dr.arange(UInt32, 256) * 8, *level)
+        lref = traverse._occluded_refs(wb, *leaders[:4], False, True, False)[0]
+        got = {}
+        for freeze in ("0", "1", "1"):
+            _opts(monkeypatch, freeze=freeze)
+            pop = occluders._popular(T, wb, lref)
+            ref, _ = occluders._level(T, wb, level, lref, 8, pop, True, False)
+            got.setdefault(freeze, []).append(ref.numpy())
+        assert pop.n > 0 and (got["0"][0] != traverse.NONE).mean() > 0.5
+        for r in got["1"]:
+            assert np.array_equal(r, got["0"][0])
