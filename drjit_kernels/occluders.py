@@ -392,12 +392,7 @@ def _popular(T, wb, lref) -> Popular:
     step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # np.unique of 125K refs: 2.2 ms
     r = dr.gather(T.UInt32, lref, dr.arange(T.UInt32, (dr.width(lref) + step - 1) // step) * step)
     tri = dr.gather(T.UInt32, T.UInt32(wb.ref_tri), r, r != NONE)
-    dr.eval(r, tri)
-    r, tri = np.asarray(r), np.asarray(tri)
-    hit = r != NONE
-    _, first, counts = np.unique(tri[hit], return_index=True, return_counts=True)
-    order = np.argsort(-counts, kind="stable")[:POPULAR]
-    best = r[hit][first[order[counts[order] >= 2]]]
+    best = _most_frequent((T.UInt64(tri) << 32 | T.UInt64(r)).numpy())
     top = np.full(POPULAR, NONE, np.uint32)
     top[: len(best)] = best
     # Read through a gather: a kernel loading a numpy-backed array directly records its
@@ -408,6 +403,27 @@ def _popular(T, wb, lref) -> Popular:
     pref = dr.gather(T.UInt32, pref, dr.arange(T.UInt32, POPULAR) * 5)
     dr.eval(ptri, pref)
     return Popular(ptri, pref, dr.opaque(T.UInt32, len(best)), len(best))
+
+
+def _most_frequent(words: np.ndarray) -> np.ndarray:
+    """A reference of each of the ``POPULAR`` triangles most frequent in ``words``
+    (``triangle << 32 | reference``, NONE references left out), two times at least,
+    most frequent first, ties by triangle index.
+
+    Why one sort of packed words: ``np.unique`` with first indices ran a stable argsort,
+    0.75 ms on 15,625 references against 0.1 for a sort (a one-off micro-benchmark),
+    with both cores waiting; and one read-back is one sync."""
+    words = np.sort(words[(words & 0xFFFFFFFF) != NONE])
+    tri = words >> 32
+    first = np.flatnonzero(np.r_[True, tri[1:] != tri[:-1]])
+    counts = np.diff(np.r_[first, len(words)])
+    if len(counts) > POPULAR:  # the candidates: counts at least the POPULAR-th largest
+        cand = np.flatnonzero(counts >= np.partition(counts, len(counts) - POPULAR)[-POPULAR])
+    else:
+        cand = np.arange(len(counts))
+    order = cand[np.argsort(-counts[cand], kind="stable")][:POPULAR]
+    order = order[counts[order] >= 2]
+    return (words[first[order]] & 0xFFFFFFFF).astype(np.uint32)
 
 
 # The cost model of ``_sample``, in ns per ray (measured here: 2-core LLVM, 16 lanes).

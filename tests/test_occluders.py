@@ -372,3 +372,24 @@ def test_replayed_level_tests_are_the_traced_ones(monkeypatch):
         assert pop.n > 0 and (got["0"][0] != traverse.NONE).mean() > 0.5
         for r in got["1"]:
             assert np.array_equal(r, got["0"][0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_most_frequent_matches_a_counting_reference(seed):
+    """``_most_frequent`` picks the triangles ``np.unique`` counts most often (two times
+    at least, ties by triangle index, NONE references left out), and for each one of
+    that triangle's references."""
+    rng = np.random.default_rng(seed)
+    n = [40, 3000, 15625, 7][seed]
+    tri = rng.integers(0, [5, 400, 20000, 3][seed], n).astype(np.uint64)
+    ref = (tri * 3 + rng.integers(0, 3, n)).astype(np.uint64)  # three pieces a triangle
+    ref[rng.random(n) < 0.2] = traverse.NONE
+    got = occluders._most_frequent(tri << 32 | ref)
+    hit = ref != traverse.NONE
+    u, counts = np.unique(tri[hit], return_counts=True)
+    order = np.argsort(-counts, kind="stable")[: occluders.POPULAR]
+    want = u[order[counts[order] >= 2]]
+    assert np.array_equal(got // 3, want)  # the triangles, in order
+    assert np.isin(got, ref[hit]).all()  # each a reference seen
+    once = np.array([1, 1, 2, 3, 4], np.uint64)  # seen once: not popular
+    assert occluders._most_frequent(once << 32 | once * 3).tolist() == [3]
