@@ -389,7 +389,7 @@ def _popular(T, wb, lref) -> Popular:
     """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at."""
     # Counted by original triangle: the pieces of a pre-split triangle are references of
     # their own, each a small share of the triangle's rays (and one test covers them all).
-    step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # np.unique of 125K refs: 2.2 ms
+    step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # bounds the host sort (np.unique, 125K: 2.2ms)
     r = dr.gather(T.UInt32, lref, dr.arange(T.UInt32, (dr.width(lref) + step - 1) // step) * step)
     tri = dr.gather(T.UInt32, T.UInt32(wb.ref_tri), r, r != NONE)
     best = _most_frequent((T.UInt64(tri) << 32 | T.UInt64(r)).numpy())
