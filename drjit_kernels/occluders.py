@@ -124,10 +124,17 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
         tests = not (level == 0 and coherent and tv.OPTS["occ_popular"] == "upper")
         ref, ok = _level(T, wb, rays(level), ref, stride, popular, tests, not coherent)
         popular = None  # the sample's set serves the level above it only
-    rest = dr.compress(ok & (ref == NONE))
-    if dr.width(rest):
-        sub = tv._gather_rays(rest, o, d, tmin, tmax, active)
-        dr.scatter(ref, _rest_refs(T, wb, sub, coherent, trace), rest)
+    batch = (o, d, tmin, tmax, active)
+    return _fill(ref, ok & (ref == NONE), batch, lambda *s: _rest_refs(T, wb, s, coherent, trace))
+
+
+def _fill(ref, todo, rays: tuple, answer: Callable):
+    """``ref`` with the lanes ``todo`` (of ``rays``, o, d, tmin, tmax, active) replaced by
+    ``answer`` of those rays, compacted: one compaction (a sync), one gather of the
+    rays, one scatter back."""
+    idx = dr.compress(todo)
+    if dr.width(idx):
+        dr.scatter(ref, answer(*tv._gather_rays(idx, *rays)), idx)
     return ref
 
 
@@ -151,10 +158,7 @@ def _rest_refs(T, wb, rays: tuple, coherent: bool, trace: Callable):
     lead = tv._gather_rays(dr.arange(T.UInt32, -(-n // k)) * k, *rays)
     ref, ok = _level(T, wb, rays, trace(*lead), k, popular_tests=False)
     # The leaders were traced: NONE is their answer (no occluder), not an undecided one.
-    left = dr.compress(ok & (ref == NONE) & (dr.arange(T.UInt32, n) % k != 0))
-    if dr.width(left):
-        dr.scatter(ref, trace(*tv._gather_rays(left, *rays)), left)
-    return ref
+    return _fill(ref, ok & (ref == NONE) & (dr.arange(T.UInt32, n) % k != 0), rays, trace)
 
 
 def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
@@ -348,14 +352,16 @@ def _later_phases(T, wb, rays: tuple, ok, ref, pop: Popular, follower, ends: lis
         if a >= pop.n:  # no popular ones left to test
             break
         dr.eval(ref, ok)  # one kernel: the mask read apart would rerun ref's loops
-        rest = dr.compress(ok & (ref == NONE) & follower)
-        if not dr.width(rest):
-            break
-        sray, st1, sok = _rays(T, adaptive, *tv._gather_rays(rest, *rays))
-        none = dr.full(T.UInt32, NONE, dr.width(rest))
-        _, sref = _test_popular(T, sray, st1, sok, none, pop, a, b)
-        dr.scatter(ref, sref, rest, sref != NONE)
+        todo = ok & (ref == NONE) & follower  # none left: an empty compaction, no kernel
+        ref = _fill(ref, todo, rays, lambda *sub, a=a, b=b: _phase(T, adaptive, sub, pop, a, b))
     return ref
+
+
+def _phase(T, adaptive: bool, rays: tuple, pop: Popular, a: int, b: int):
+    """The references of ``rays`` (NONE where none hits) from the popular ones ``a`` to
+    ``b`` of ``pop``."""
+    ray, t1, ok = _rays(T, adaptive, *rays)
+    return _test_popular(T, ray, t1, ok, dr.full(T.UInt32, NONE, dr.width(t1)), pop, a, b)[1]
 
 
 def _test_popular(T, ray, t1, ok, ref, pop: Popular, start: int = 0, stop: int = POPULAR):

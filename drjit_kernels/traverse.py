@@ -937,8 +937,9 @@ class _Root:
     @staticmethod
     def of(T: _Types, words: tuple) -> _Root:
         """From ``wide.top_words``'s (record, planes, references)."""
-        q, box, kids = words
-        return _Root(tuple(map(T.UInt64, q)), tuple(map(T.UInt64, box)), tuple(map(T.UInt32, kids)))
+        from .wide import top_words_as
+
+        return _Root(*top_words_as(words, T.UInt64))
 
     @staticmethod
     def pick(level1: list, cur) -> _Root:
@@ -1250,8 +1251,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root")
 
 
-def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, any_hit: bool,
-                  counters: bool) -> None:  # fmt: skip
+def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -> None:
     """The node step of lanes at a depth-1 node (an inner child of the root), with no
     triangle pending, in a symbolic ``if`` that packets skip when none is; ``st`` as in
     ``_leaf_rounds``, updated in place.
@@ -1264,7 +1264,7 @@ def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, any_hit: bool,
     at1 = cur == wd.level1[0][0]
     for i, _ in wd.level1[1:]:
         at1 |= cur == i
-    on = _unhit(at1 & (tc >= te), ref, any_hit)
+    on = _unhit(at1 & (tc >= te), ref, wd.any_hit)
     _top_visit(T, wd, ray, st, counters, on, lambda cur: _Root.pick(wd.level1, cur), "trbvh_level1")
 
 
@@ -1326,7 +1326,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
         if wd.root is not None:
             _root_visit(T, wd, ray, st, counters)
         if wd.level1:
-            _level1_visit(T, wd, ray, st, any_hit, counters)
+            _level1_visit(T, wd, ray, st, counters)
         _leaf_rounds(T, wd, ray, st, any_hit, counters)
         return tuple(st)
 

@@ -232,6 +232,13 @@ def top_words(q: Any, box: np.ndarray, child: np.ndarray, width: int, UInt64: ty
     return words(0, 0), level1
 
 
+def top_words_as(words: tuple, UInt64: type) -> tuple:
+    """``top_words``'s (record, planes, references) of one node as ``UInt64`` (and its
+    UInt32) arrays: a Mitsuba variant's, or a loop's."""
+    UInt32 = dr.uint32_array_t(UInt64)
+    return tuple(tuple(map(t, g)) for t, g in zip((UInt64, UInt64, UInt32), words, strict=True))
+
+
 def quantise_dr(boxes: np.ndarray, valid: np.ndarray, UInt64: type) -> Any:
     """8-bit conservative child boxes (Ylitie et al. 2017 style), as UInt64 words per node:
 

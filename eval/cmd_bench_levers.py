@@ -44,7 +44,8 @@ def _parse(variant: str, opts: dict) -> dict:
 
 def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
     """Best time of Mitsuba's and of every variant's queries on ``rays``, and each
-    variant's disagreements with the first one: {(who, 'c'|'a'): s, ('diff', v): n}."""
+    variant's disagreements with the first one: {(who, 'c'|'a'): s, ('diff', v): n}.
+    ``clock``: a timer (seconds), or None to sum the query's kernel times."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
@@ -64,7 +65,7 @@ def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
 
     def timed(fn) -> float:
         dr.sync_thread()
-        if clock == "kernels":
+        if clock is None:
             dr.kernel_history()  # drop what earlier launches left
             dr.eval(fn())
             dr.sync_thread()
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
     acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
     sets = ray_sets(scene, st.positions, st.indices, args.rays)
-    clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock, "kernels")
+    clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock)
     history = dr.flag(dr.JitFlag.KernelHistory)
     if args.clock == "kernels":
         dr.set_flag(dr.JitFlag.KernelHistory, True)

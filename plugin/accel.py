@@ -26,7 +26,7 @@ import drjit as dr  # safe: importing trbvh.plugin has already set up libLLVM
 import mitsuba as mi
 from trbvh.drjit_kernels import traverse
 from trbvh.drjit_kernels.layout import Bvh
-from trbvh.drjit_kernels.wide import WideBvh, collapse, quantisable
+from trbvh.drjit_kernels.wide import WideBvh, collapse, quantisable, top_words_as
 
 from .triangles import SceneTriangles, scene_triangles
 
@@ -51,12 +51,6 @@ def default_builder(config: Any = None) -> Builder:
     return lambda positions, indices: build(positions, indices, config)
 
 
-def _words_as_mi(words: tuple) -> tuple:
-    """``wide.top_words``'s (record, planes, references) as the current variant's types."""
-    u64 = dr.uint64_array_t(mi.Float)
-    return tuple(tuple(map(t, g)) for t, g in zip((u64, u64, mi.UInt32), words, strict=True))
-
-
 def _as_mi(bvh: Bvh | WideBvh) -> Bvh | WideBvh:
     """The BVH with its arrays as the current variant's (AD) types: converted once here,
     not on every query inside the render loop."""
@@ -70,8 +64,8 @@ def _as_mi(bvh: Bvh | WideBvh) -> Bvh | WideBvh:
             node_child=mi.UInt32(bvh.node_child),
             tri=u64(bvh.tri),
             ref_tri=mi.UInt32(bvh.ref_tri),
-            root=_words_as_mi(bvh.root),
-            level1=tuple((mi.UInt32(i), _words_as_mi(r)) for i, r in bvh.level1),
+            root=top_words_as(bvh.root, u64),
+            level1=tuple((mi.UInt32(i), top_words_as(r, u64)) for i, r in bvh.level1),
         )
     return dataclasses.replace(
         bvh,
