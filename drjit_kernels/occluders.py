@@ -35,10 +35,9 @@ counted on up to ``COST_SAMPLE`` rays of the bottom level (``_traversal_ns``), b
 the bottom level is traced; or on the bottom level's popular occluders replayed on it
 (``_worth_it``). Its overhead is then that of those steps (museum-composite camera
 rays, turned down on the count: 0.3 ms, against 1.0 when the whole bottom level, 15,625
-rays, was counted; one-off script). (One loop
-over the neighbours' and the popular occluders, with a select for the candidate,
-measured 5-15% slower than the two unrolled neighbour tests and a loop over the popular
-ones.)
+rays, was counted; one-off script). (One loop over the neighbours' and the popular
+occluders, with a select for the candidate, measured 5-15% slower than the two unrolled
+neighbour tests and a loop over the popular ones.)
 """
 
 from __future__ import annotations
@@ -395,7 +394,7 @@ def _popular(T, wb, lref) -> Popular:
     """Up to ``POPULAR`` triangles that the most leaders (two at least) stopped at."""
     # Counted by original triangle: the pieces of a pre-split triangle are references of
     # their own, each a small share of the triangle's rays (and one test covers them all).
-    step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # bounds the host sort (np.unique, 125K: 2.2ms)
+    step = max(1, dr.width(lref) // POPULAR_SAMPLE)  # bounds the host sort (_most_frequent)
     r = dr.gather(T.UInt32, lref, dr.arange(T.UInt32, (dr.width(lref) + step - 1) // step) * step)
     tri = dr.gather(T.UInt32, T.UInt32(wb.ref_tri), r, r != NONE)
     best = _most_frequent((T.UInt64(tri) << 32 | T.UInt64(r)).numpy())
