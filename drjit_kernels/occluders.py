@@ -16,10 +16,17 @@ packet-uniform load (``packets`` module docstring), so here rays share *results*
    on the top level of a coherent batch, whose leaders are its rays' near neighbours:
    ``_level``); the first four on every ray, the others on the rays still undecided,
    compacted (``_later_phases``: a packet ran as many tests as its slowest lane);
-3. only the rays that no test hits, on any level, are traced in full, compacted, in one
-   call: two traced loops per query, whatever the depth; in a coherent batch (camera
-   rays) every fourth of them first, the others testing those leaders' occluders
-   (``_rest_refs``: they come in runs of neighbouring pixels), and then the rest.
+3. the rays that no test hits are traced in full, compacted: on each level above the
+   lowest before the level below tests them (``OPTS["occ_eager"]``), so that their
+   followers test an occluder of their own leader and not none; on the lowest level
+   in one call at the end, in a coherent batch (camera rays) every fourth of them
+   first, the others testing those leaders' occluders (``_rest_refs``: they come in
+   runs of neighbouring pixels), and then the rest.
+
+Why each level's undecided rays are traced at once: on kitchen's camera rays 96% of the
+followers that no test decided had a leader that was undecided itself (67% had two), and
+tracing the 5,316 undecided leaders of the level above first took the undecided rays of
+the lowest level from 46,718 to 16,590 (conference: 76,824 to 57,873; one-off count).
 
 The answer (occluded or not) is exactly the full traversal's: a test that hits is a hit
 of the ray (the same watertight test the traversal uses, on the whole triangle, within
@@ -62,6 +69,7 @@ MIN_SAMPLE = 256  # "auto": the bottom level (the cost model samples it) has at 
 COST_SAMPLE = 1024  # rays of the bottom level traced with counters, at most (_traversal_ns)
 POPULAR = 16  # most frequent leader occluders, tested by every undecided ray
 POPULAR_SAMPLE = 1 << 14  # leaders whose occluders are counted for the popular set
+FILL_STEPS = 8  # size classes per octave of the compacted subsets (``_fill``)
 REST_MIN = 1 << 12  # undecided rays that take leaders of their own (``_rest_refs``)
 
 
@@ -103,8 +111,9 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
 
     Levels (``_levels``): the bottom one is traced in full (under ``check`` once the
     cost model, ``_sample``, has not turned the passes down), each level above tests
-    its followers against the level below (``_level``), and the rays no level decided,
-    leaders included, are traced together at the end. ``trace(o, d, tmin, tmax, active)``
+    its followers against the level below (``_level``) and, but for the lowest, traces
+    the rays it left undecided (``OPTS["occ_eager"]``); the lowest level's undecided
+    rays are traced at the end (``_rest_refs``). ``trace(o, d, tmin, tmax, active)``
     traces a subset in full and returns its references."""
     T = tv._wide_types(wb, o)
     coherent = False  # a forced stride (no ``check``): every level tests popular ones
@@ -119,21 +128,42 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
             return None
     if len(sizes) == 1:  # the bottom level is every ray: all traced already
         return ref
+    eager = tv.OPTS["occ_eager"] != "0"
     for level in range(len(sizes) - 2, -1, -1):
         tests = not (level == 0 and coherent and tv.OPTS["occ_popular"] == "upper")
-        ref, ok = _level(T, wb, rays(level), ref, stride, popular, tests, not coherent)
+        lrays = rays(level)
+        ref, ok = _level(T, wb, lrays, ref, stride, popular, tests, not coherent)
         popular = None  # the sample's set serves the level above it only
+        # The leaders' NONE is an answer where the level below was traced or filled.
+        todo = ok & (ref == NONE)
+        if eager or level == len(sizes) - 2:
+            todo &= dr.arange(T.UInt32, dr.width(ok)) % stride != 0
+        if level and eager:
+            dr.eval(ref, todo)  # one kernel: the mask read apart would rerun the tests
+            ref = _fill(ref, todo, lrays, trace)
     batch = (o, d, tmin, tmax, active)
-    return _fill(ref, ok & (ref == NONE), batch, lambda *s: _rest_refs(T, wb, s, coherent, trace))
+    return _fill(ref, todo, batch, lambda *s: _rest_refs(T, wb, s, coherent, trace))
 
 
 def _fill(ref, todo, rays: tuple, answer: Callable):
     """``ref`` with the lanes ``todo`` (of ``rays``, o, d, tmin, tmax, active) replaced by
     ``answer`` of those rays, compacted: one compaction (a sync), one gather of the
-    rays, one scatter back."""
+    rays, one scatter back.
+
+    The compacted rays are padded with inactive lanes to their size class
+    (``traverse.size_class``, eighths of an octave: at most 1/8 more lanes, which leave
+    their loops at once): the recordings ``answer`` replays are keyed on its width, and
+    an exact count, new with every batch of rays, recorded them again at every call
+    (kitchen's camera rays, any hit, fresh rays of the same count each call: 46-58 ms a
+    call against 17-19 replayed; a one-off script)."""
     idx = dr.compress(todo)
-    if dr.width(idx):
-        dr.scatter(ref, answer(*tv._gather_rays(idx, *rays)), idx)
+    m = dr.width(idx)
+    if m:
+        j = dr.arange(type(idx), tv.size_class(m, FILL_STEPS))
+        live = j < dr.opaque(type(idx), m)  # a value, not a literal: one kernel for all m
+        idx = dr.gather(type(idx), idx, dr.minimum(j, dr.opaque(type(idx), m - 1)))
+        o, d, tmin, tmax, active = tv._gather_rays(idx, *rays)
+        dr.scatter(ref, answer(o, d, tmin, tmax, active & live), idx, live)
     return ref
 
 

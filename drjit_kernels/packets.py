@@ -240,7 +240,7 @@ def add_strays(wb, o, d, tmin, tmax, any_hit: bool, k: int, active, ans):
         m = dr.width(lanes)
         if m == 0:
             continue
-        j = dr.arange(T.UInt32, 1 << (m - 1).bit_length())
+        j = dr.arange(T.UInt32, tv.size_class(m))
         live = j < dr.opaque(T.UInt32, m)  # a value, not a literal: one kernel for all m
         ids = dr.gather(T.UInt32, lanes, j, live) * k + r
         o2, d2, t0, t1, act = tv._gather_rays(ids, o, d, tmin, tmax, active)

@@ -108,7 +108,9 @@ STACK_SIZE = 128
 # the shared occluders' bottom level (leaders ``stride**L`` rays apart), "spread" (the
 # one for incoherent rays) or "batch" (the one the batch's coherence picks); occ_rest:
 # the stride of the leaders that a coherent batch's undecided rays take before they
-# are traced ("0": none, ``occluders._rest_refs``).
+# are traced ("0": none, ``occluders._rest_refs``); occ_eager: "1" each level above the
+# lowest traces its undecided rays before the level below tests them, "0" they wait for
+# the final trace (``occluders.occluded_refs``).
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -134,6 +136,7 @@ OPTS = {
     "occ_phases": "4:16",
     "occ_bottom": "spread",
     "occ_rest": "4",
+    "occ_eager": "1",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -482,6 +485,16 @@ def intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hit
     if sorts_rays(bvh):
         return _sorted_intersect(bvh, o, d, tmin, tmax, counters, active)
     return _intersect(bvh, o, d, tmin, tmax, counters, active)
+
+
+def size_class(m: int, steps: int = 1) -> int:
+    """The least width of at least ``m`` among ``steps`` classes per octave (powers of two
+    for ``steps`` = 1): the width a subset of ``m`` rays is padded to, so that the
+    recordings of its queries, keyed on their widths, serve every count of a class."""
+    if m <= steps:
+        return m
+    step = (1 << ((m - 1).bit_length() - 1)) // steps
+    return -(-m // step) * step
 
 
 def _gather_rays(idx, o, d, tmin, tmax, active):

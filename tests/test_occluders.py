@@ -393,3 +393,67 @@ def test_most_frequent_matches_a_counting_reference(seed):
     assert np.isin(got, ref[hit]).all()  # each a reference seen
     once = np.array([1, 1, 2, 3, 4], np.uint64)  # seen once: not popular
     assert occluders._most_frequent(once << 32 | once * 3).tolist() == [3]
+
+
+@pytest.mark.parametrize("steps", [1, 8])
+def test_size_classes_bound_the_padding_and_the_recordings(steps):
+    """``traverse.size_class``: at least ``m``, at most ``1/steps`` more (powers of two
+    for 1 step), and at most ``steps`` classes per octave, so a subset's queries record
+    once per class however its count moves between batches."""
+    m = np.arange(1, 1 << 14)
+    c = np.array([traverse.size_class(int(x), steps) for x in m])
+    assert (c >= m).all() and (np.diff(c) >= 0).all()
+    big = m > steps
+    assert (c[big] <= m[big] * (1 + 1 / steps)).all()
+    for lo in (1 << 9, 1 << 12):
+        assert len(np.unique(c[(m > lo) & (m <= 2 * lo)])) == steps
+    if steps == 1:
+        assert (c & (c - 1) == 0).all()
+
+
+def test_fill_answers_a_padded_subset(monkeypatch):
+    """``_fill`` hands ``answer`` the compacted rays padded to their size class with
+    inactive lanes, and writes back the live lanes only: the same references as an
+    exact subset, for two counts of one class (one width, so one recording)."""
+    rng = np.random.default_rng(5)
+    wb = _wall_scene(rng, 700)
+    o, d, t0, t1 = _args(_camera_rays(4096))
+    rays = (o, d, t0, t1, Bool(True))
+    want = traverse._occluded_refs(wb, o, d, t0, t1, False, True, False)[0].numpy()
+    widths = []
+
+    def answer(o, d, tmin, tmax, active):
+        widths.append((len(tmax), int(dr.count(active)[0])))
+        return traverse._occluded_refs(wb, o, d, tmin, tmax, False, active, False)[0]
+
+    for m in (1000, 1010):
+        todo = np.zeros(4096, bool)
+        todo[rng.choice(4096, m, replace=False)] = True
+        ref = UInt32(np.where(todo, traverse.NONE, 7).astype(np.uint32))
+        got = occluders._fill(ref, Bool(todo), rays, answer).numpy()
+        assert np.array_equal(got[todo], want[todo]) and (got[~todo] == 7).all()
+    assert widths == [(1024, 1000), (1024, 1010)]
+
+
+def test_upper_levels_trace_their_undecided_rays_first(monkeypatch):
+    """``occ_eager``: a level's undecided rays (leaders of the level below) are traced
+    before the level below tests them, so their followers test their own occluders, not
+    none: fewer undecided rays on the lowest level than without, the same answers as
+    the per-ray loop. Three levels here: 4096 rays, 512 and 64 leaders."""
+    wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 21)
+    monkeypatch.setattr(occluders, "MIN_SAMPLE", 64)
+    counts = {}
+    for eager in ("0", "1"):
+        _opts(monkeypatch, occ_eager=eager, occ_rest="0")
+        traced = []
+
+        def trace(o, d, tmin, tmax, active, spread=False, traced=traced):
+            traced.append(int(dr.count(active)[0]))
+            return traverse._occluded_refs(wb, o, d, tmin, tmax, False, active, False)[0]
+
+        ref = occluders.occluded_refs(wb, o, d, t0, t1, 8, True, trace, check=lambda: 1.0)
+        assert np.array_equal(ref.numpy() != traverse.NONE, want != traverse.NONE)
+        assert traced[0] == 64  # the bottom level
+        counts[eager] = traced[1:]
+    assert len(counts["0"]) == 1 and len(counts["1"]) == 2
+    assert counts["1"][0] > 0 and counts["1"][1] < counts["0"][0]
