@@ -11,6 +11,9 @@ execution times of the kernels a query launched (``dr.kernel_history``; Mitsuba'
 includes its Embree calls): the traversal alone, without the Python, launch and read-back
 gaps between kernels that wall time adds. Every variant's hits are checked
 against the first variant's (``diff`` = rays whose t or occlusion differ).
+``--fresh``: every timed run traces a new draw of the ray set, of the same kind and
+count (``rays.ray_sets``), never traced before: what a renderer sees from one frame to
+the next, where the same rays every run let every recording replay.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rays", type=int, default=1_000_000, help="rays per set")
     p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept")
     p.add_argument("--clock", choices=("wall", "cpu", "kernels"), default="wall")
+    p.add_argument("--fresh", action="store_true", help="a new draw of the rays every run")
     p.set_defaults(func=run)
 
 
@@ -42,18 +46,22 @@ def _parse(variant: str, opts: dict) -> dict:
     return out
 
 
-def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
-    """Best time of Mitsuba's and of every variant's queries on ``rays``, and each
-    variant's disagreements with the first one: {(who, 'c'|'a'): s, ('diff', v): n}.
-    ``clock``: a timer (seconds), or None to sum the query's kernel times."""
+def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> dict:
+    """Best time of Mitsuba's and of every variant's queries on the rays of ``draws`` (one
+    array: the same rays every run; more: the first for the warm-up, then a new one
+    every run), and each variant's disagreements with the first one on the first draw:
+    {(who, 'c'|'a'): s, ('diff', v): n}. ``clock``: a timer (seconds), or None to sum
+    the query's kernel times."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
     from .rays import _mi_ray
 
-    ray, on = _mi_ray(rays), mi.Bool(True)
-    dr.eval(ray)
+    on = mi.Bool(True)
+    rays = [_mi_ray(r) for r in draws]
+    dr.eval(rays)
+    ray = rays[0]
     ours = {
         "c": lambda: acc.ray_intersect_preliminary(ray, on).t,
         "a": lambda: acc.ray_test(ray, on),
@@ -81,7 +89,8 @@ def _bench_set(scene, acc, rays, variants: dict, repeat: int, clock) -> dict:
         got = [np.asarray(q()) for q in ours.values()]
         ref = ref or got
         out["diff", v] = sum(int(np.sum(a != b)) for a, b in zip(got, ref, strict=True))
-    for _ in range(max(1, repeat)):
+    for i in range(max(1, repeat)):
+        ray = rays[(i + 1) % len(rays)]  # the lambdas read it
         for k, fn in theirs.items():
             out["mi", k] = min(out.get(("mi", k), np.inf), timed(fn))
         for v, opts in variants.items():
@@ -109,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     # Quantised nodes as well, so the 'quantised' switch has something to read.
     wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
     acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
-    sets = ray_sets(scene, st.positions, st.indices, args.rays)
+    draws = [ray_sets(scene, st.positions, st.indices, args.rays, j)
+             for j in range(1 + args.repeat if args.fresh else 1)]  # fmt: skip
     clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock)
     history = dr.flag(dr.JitFlag.KernelHistory)
     if args.clock == "kernels":
@@ -118,10 +128,10 @@ def run(args: argparse.Namespace) -> int:
     print("|---|---|---|---:|---:|---:|---:|---:|")
     try:
         for s in [x.strip() for x in args.sets.split(",") if x.strip()]:
-            b = _bench_set(scene, acc, sets[s], variants, args.repeat, clock)
+            b = _bench_set(scene, acc, [d[s] for d in draws], variants, args.repeat, clock)
             for v in variants:
                 print(
-                    f"| {name} | {s} {len(sets[s]):,} | {v or 'defaults'} "
+                    f"| {name} | {s} {len(draws[0][s]):,} | {v or 'defaults'} "
                     f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.1f} "
                     f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.1f} "
                     f"| {b['diff', v]} |"
@@ -130,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         traverse.OPTS.clear()
         traverse.OPTS.update(base)
         dr.set_flag(dr.JitFlag.KernelHistory, history)
-    print(f"\nclock: {args.clock}; ratio = Mitsuba's time / ours (same run); threads: "
+    fresh = "; a new draw of rays every run" if args.fresh else ""
+    print(f"\nclock: {args.clock}{fresh}; ratio = Mitsuba's time / ours (same run); threads: "
           f"{dr.thread_count()}; {machine.describe()}")  # fmt: skip
     return 0

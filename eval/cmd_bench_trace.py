@@ -8,6 +8,9 @@ random rays from outside), the same rays go through
 
 in the same process, alternating ours and theirs ``--repeat`` times and keeping each
 one's best (the machine is shared: ratios are what count, absolute Mrays/s are noisy).
+``--fresh``: every timed run traces a new draw of each set (``rays.ray_sets``), which
+no query has seen, as a renderer's next frame would be, instead of the same rays again
+(whose recorded loops, ``traverse._wide_query``, then all replay).
 Both calls return Mitsuba types (``PreliminaryIntersection3f`` / ``Bool``), so per-call
 overheads of the adapter are part of our time, as they would be in an integrator.
 
@@ -68,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--rays", type=int, default=1_000_000, help="rays per set (default 1M)")
     p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept (>= 1)")
+    p.add_argument("--fresh", action="store_true", help="a new draw of the rays every timed run")
     p.add_argument("--sets", default="primary,diffuse,random", help="comma-separated ray sets")
     p.add_argument(
         "--width",
@@ -154,16 +158,20 @@ def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
     return float(iters.mean() / per_packet) if per_packet > 0 else 1.0
 
 
-def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
-    """One ray set through both accels: Mrays/s and statistics (see the module docstring)."""
+def bench_set(scene, accel, rays, repeat: int) -> dict:
+    """One ray set through both accels: Mrays/s and statistics (see the module docstring).
+    ``rays``: one array (the same rays every run), or a list of draws of the set (the
+    first for the warm-up and the statistics, then a new one every timed run)."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
     from .rays import _mi_ray
 
-    ray = _mi_ray(rays)
-    dr.eval(ray)
+    draws = [_mi_ray(r) for r in (rays if isinstance(rays, list) else [rays])]
+    counts = [len(r) for r in (rays if isinstance(rays, list) else [rays])]
+    dr.eval(draws)
+    ray = draws[0]
     active = mi.Bool(True)
 
     def ours_c():
@@ -180,15 +188,18 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     def theirs_a():
         return scene.ray_test(ray, active=active)
 
-    best = {}
+    best = {}  # the best rate of each query, Mrays/s
     fns = {"ours_c": ours_c, "mi_c": theirs_c, "ours_a": ours_a, "mi_a": theirs_a}
     for f in fns.values():  # warm-up: kernel compilation / cache load
         dr.eval(f())
-    for _ in range(max(1, repeat)):
+    for i in range(max(1, repeat)):
+        j = (i + 1) % len(draws)
+        ray = draws[j]  # noqa: F841 (the queries read it)
         for k, f in fns.items():
-            best[k] = min(best.get(k, np.inf), _time(f))
-    n = len(rays)
-    row = {"rays": n} | {f"mrays_{k}": n / s / 1e6 for k, s in best.items()}
+            best[k] = max(best.get(k, 0.0), counts[j] / _time(f) / 1e6)
+    ray = draws[0]  # noqa: F841
+    n = counts[0]
+    row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}
     row["ratio_c"] = row["mrays_ours_c"] / row["mrays_mi_c"]
     row["ratio_a"] = row["mrays_ours_a"] / row["mrays_mi_a"]
     # Agreement of the closest-hit t with Embree (a sanity check, not a test).
@@ -218,8 +229,10 @@ def bench_set(scene, accel, rays: np.ndarray, repeat: int) -> dict:
     return row
 
 
-def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int = 0, log=None):
-    """Rows of the table for ``scenes`` = [(name, mi.Scene)]."""
+def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int = 0, log=None,
+                 fresh: bool = False):  # fmt: skip
+    """Rows of the table for ``scenes`` = [(name, mi.Scene)]; ``fresh``: a new draw of
+    the rays every timed run (``bench_set``)."""
     from trbvh.plugin.accel import TrbvhAccel
     from trbvh.plugin.triangles import scene_triangles
 
@@ -230,10 +243,11 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
         st = scene_triangles(scene)
         bvh = cached_bvh(name, st, width) if st.num_triangles else None
         accel = TrbvhAccel(scene, bvh=bvh, triangles=st, width=width)
-        all_sets = ray_sets(scene, st.positions, st.indices, n_rays)
+        draws = [ray_sets(scene, st.positions, st.indices, n_rays, j)
+                 for j in range(1 + repeat if fresh else 1)]  # fmt: skip
         for s in sets:
             row = {"scene": name, "set": s, "triangles": st.num_triangles}
-            row |= bench_set(scene, accel, all_sets[s], repeat)
+            row |= bench_set(scene, accel, [d[s] for d in draws], repeat)
             rows.append(row)
             if log:
                 log(row)
@@ -370,14 +384,16 @@ def run(args: argparse.Namespace) -> int:
     width = DEFAULT_WIDTH if args.width is None else args.width
     if width not in (0, 2, 4, 8, 16):
         raise ValueError(f"--width must be 0 (binary), 2, 4, 8 or 16, got {width}")
-    rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width)
+    rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width,
+                        fresh=args.fresh)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
     if args.json:
         print(json.dumps(rows))
     else:
         print(table(rows))
-        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}; "
+        fresh = "; a new draw of rays every timed run" if args.fresh else ""
+        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}{fresh}; "
               f"{machine.describe()}")  # fmt: skip
         if width:
             print()

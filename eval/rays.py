@@ -104,11 +104,12 @@ def random_rays(positions: np.ndarray, indices: np.ndarray, n: int, seed: int = 
     return _pack(o, d)
 
 
-def ray_sets(scene, positions, indices, n: int) -> dict[str, np.ndarray]:
-    """The three benchmark sets of one scene: ``primary``, ``diffuse``, ``random``."""
-    prim = primary_rays(scene, n)
+def ray_sets(scene, positions, indices, n: int, draw: int = 0) -> dict[str, np.ndarray]:
+    """The three benchmark sets of one scene: ``primary``, ``diffuse``, ``random``;
+    ``draw``: another draw of the same sets (new jitter, bounces and random rays)."""
+    prim = primary_rays(scene, n, 3 * draw)
     return {
         "primary": prim,
-        "diffuse": diffuse_rays(scene, prim),
-        "random": random_rays(positions, indices, n),
+        "diffuse": diffuse_rays(scene, prim, 3 * draw + 1),
+        "random": random_rays(positions, indices, n, 3 * draw + 2),
     }

@@ -425,3 +425,37 @@ def test_bench_levers_kernel_clock(capsys):
     assert all(r[8].strip() == "0" for r in rows)
     assert "clock: kernels" in out
     assert not dr.flag(dr.JitFlag.KernelHistory)
+
+
+def test_ray_set_draws_differ_and_repeat():
+    """``ray_sets(..., draw)``: another draw is other rays of the same kinds and count
+    (but diffuse, whose count follows the primary hits); the same draw, the same rays."""
+    import mitsuba as mi
+    from trbvh.eval.rays import ray_sets
+    from trbvh.eval.scenes import builtin_scenes
+    from trbvh.plugin.triangles import scene_triangles
+
+    scene = mi.load_dict(builtin_scenes()["cornell-box"])
+    st = scene_triangles(scene)
+    a, b, a2 = (ray_sets(scene, st.positions, st.indices, 500, j) for j in (0, 1, 0))
+    for s in ("primary", "diffuse", "random"):
+        assert np.array_equal(a[s], a2[s])
+        assert not np.array_equal(a[s][:100], b[s][:100])
+    assert len(a["primary"]) == len(b["primary"]) and len(a["random"]) == len(b["random"])
+
+
+@pytest.mark.parametrize("cmd", ["bench-trace", "bench-levers"])
+def test_fresh_draws_are_timed_one_per_run(cmd, capsys, monkeypatch):
+    """``--fresh``: 1 + repeat draws of the sets (the warm-up's, then one per timed run,
+    so the queries see each ray set once), and the footer says so."""
+    from trbvh.eval import rays
+
+    seeds = []
+    draw = rays.random_rays
+    monkeypatch.setattr(
+        rays, "random_rays", lambda p, i, n, seed: seeds.append(seed) or draw(p, i, n, seed)
+    )
+    args = [cmd, "cornell-box", "--rays", "400", "--repeat", "3", "--sets", "random", "--fresh"]
+    assert cli.main(args) == 0
+    assert "a new draw of rays every" in capsys.readouterr().out
+    assert seeds == [2, 5, 8, 11]
