@@ -137,7 +137,7 @@ def occluded_refs(wb, o, d, tmin, tmax, stride: int, active, trace: Callable, ch
         # The leaders' NONE is an answer where the level below was traced or filled.
         todo = ok & (ref == NONE)
         if eager or level == len(sizes) - 2:
-            todo &= dr.arange(T.UInt32, dr.width(ok)) % stride != 0
+            todo &= _followers(T, dr.width(ok), stride)
         if level and eager:
             dr.eval(ref, todo)  # one kernel: the mask read apart would rerun the tests
             ref = _fill(ref, todo, lrays, trace)
@@ -154,17 +154,18 @@ def _fill(ref, todo, rays: tuple, answer: Callable):
     (``traverse.size_class``, eighths of an octave: at most 1/8 more lanes, which leave
     their loops at once): the recordings ``answer`` replays are keyed on its width, and
     an exact count, new with every batch of rays, recorded them again at every call
-    (kitchen's camera rays, any hit, fresh rays of the same count each call: 46-58 ms a
-    call against 17-19 replayed; a one-off script)."""
-    idx = dr.compress(todo)
-    m = dr.width(idx)
-    if m:
-        j = dr.arange(type(idx), tv.size_class(m, FILL_STEPS))
-        live = j < dr.opaque(type(idx), m)  # a value, not a literal: one kernel for all m
-        idx = dr.gather(type(idx), idx, dr.minimum(j, dr.opaque(type(idx), m - 1)))
+    (kitchen's camera rays, any hit, 15 draws of 1M rays each traced once: median 40.4
+    ms a call with exact counts, 13.2 with the classes; a one-off script)."""
+    idx, live = tv.compress_padded(todo, FILL_STEPS)
+    if idx is not None:
         o, d, tmin, tmax, active = tv._gather_rays(idx, *rays)
         dr.scatter(ref, answer(o, d, tmin, tmax, active & live), idx, live)
     return ref
+
+
+def _followers(T, n: int, stride: int):
+    """The followers among ``n`` rays whose every ``stride``-th one is a leader."""
+    return dr.arange(T.UInt32, n) % stride != 0
 
 
 def _rest_refs(T, wb, rays: tuple, coherent: bool, trace: Callable):
@@ -187,7 +188,7 @@ def _rest_refs(T, wb, rays: tuple, coherent: bool, trace: Callable):
     lead = tv._gather_rays(dr.arange(T.UInt32, -(-n // k)) * k, *rays)
     ref, ok = _level(T, wb, rays, trace(*lead), k, popular_tests=False)
     # The leaders were traced: NONE is their answer (no occluder), not an undecided one.
-    return _fill(ref, ok & (ref == NONE) & (dr.arange(T.UInt32, n) % k != 0), rays, trace)
+    return _fill(ref, ok & (ref == NONE) & _followers(T, n, k), rays, trace)
 
 
 def takes_passes(wb, o, d, tmin, tmax, stride: int, active=True) -> bool:
@@ -297,8 +298,7 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None
     ends = [int(x) for x in tv.OPTS["occ_phases"].split(":")] if phased else [POPULAR]
     ref, ok = _first_tests(T, wb, rays, lref, stride, pop, ends[0])
     if pop is not None:
-        follower = dr.arange(T.UInt32, dr.width(ok)) % stride != 0
-        ref = _later_phases(T, wb, rays, ok, ref, pop, follower, ends)
+        ref = _later_phases(T, wb, rays, ok, ref, pop, _followers(T, dr.width(ok), stride), ends)
     return ref, ok
 
 

@@ -236,13 +236,10 @@ def add_strays(wb, o, d, tmin, tmax, any_hit: bool, k: int, active, ans):
     T = tv._wide_types(wb, o)
     pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
     for r, mask in enumerate(pk.strays, start=1):
-        lanes = dr.compress(mask)
-        m = dr.width(lanes)
-        if m == 0:
+        lanes, live = tv.compress_padded(mask)
+        if lanes is None:
             continue
-        j = dr.arange(T.UInt32, tv.size_class(m))
-        live = j < dr.opaque(T.UInt32, m)  # a value, not a literal: one kernel for all m
-        ids = dr.gather(T.UInt32, lanes, j, live) * k + r
+        ids = lanes * k + r
         o2, d2, t0, t1, act = tv._gather_rays(ids, o, d, tmin, tmax, active)
         part = tv._wide_query("plain", wb, o2, d2, t0, t1, any_hit, False, 1, act & live)
         if any_hit:

@@ -497,6 +497,21 @@ def size_class(m: int, steps: int = 1) -> int:
     return -(-m // step) * step
 
 
+def compress_padded(mask, steps: int = 1) -> tuple:
+    """(indices, live) of the lanes of ``mask``, compacted (a sync) and padded to their
+    ``size_class``: the padding lanes' index is 0 and their ``live`` False, a value,
+    not a literal, so one kernel serves every count; (None, None) where no lane is set.
+    Callers trace the subset with ``active & live`` and write back where ``live``."""
+    idx = dr.compress(mask)
+    m = dr.width(idx)
+    if not m:
+        return None, None
+    UInt32 = type(idx)
+    j = dr.arange(UInt32, size_class(m, steps))
+    live = j < dr.opaque(UInt32, m)
+    return dr.gather(UInt32, idx, j, live), live
+
+
 def _gather_rays(idx, o, d, tmin, tmax, active):
     """The rays ``idx`` (a permutation or a subset) as (o, d, tmin, tmax, active)."""
     n = dr.width((o, d, tmin, tmax))  # broadcast inputs first: gather reads an array

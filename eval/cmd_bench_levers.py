@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
     from . import machine
     from .cmd_bench_trace import load_scenes
-    from .rays import ray_sets
+    from .rays import ray_set_draws
 
     base = dict(traverse.OPTS)
     variants = {v: _parse(v, base) for v in args.variants or [""]}
@@ -118,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
     # Quantised nodes as well, so the 'quantised' switch has something to read.
     wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
     acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
-    draws = [ray_sets(scene, st.positions, st.indices, args.rays, j)
-             for j in range(1 + args.repeat if args.fresh else 1)]  # fmt: skip
+    draws = ray_set_draws(scene, st.positions, st.indices, args.rays,
+                          1 + args.repeat if args.fresh else 1)  # fmt: skip
     clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock)
     history = dr.flag(dr.JitFlag.KernelHistory)
     if args.clock == "kernels":

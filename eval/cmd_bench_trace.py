@@ -158,9 +158,9 @@ def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
     return float(iters.mean() / per_packet) if per_packet > 0 else 1.0
 
 
-def bench_set(scene, accel, rays, repeat: int) -> dict:
+def bench_set(scene, accel, draws: list, repeat: int) -> dict:
     """One ray set through both accels: Mrays/s and statistics (see the module docstring).
-    ``rays``: one array (the same rays every run), or a list of draws of the set (the
+    ``draws``: arrays of the set's rays, one (the same rays every run) or more (the
     first for the warm-up and the statistics, then a new one every timed run)."""
     import drjit as dr
     import mitsuba as mi
@@ -168,8 +168,8 @@ def bench_set(scene, accel, rays, repeat: int) -> dict:
 
     from .rays import _mi_ray
 
-    draws = [_mi_ray(r) for r in (rays if isinstance(rays, list) else [rays])]
-    counts = [len(r) for r in (rays if isinstance(rays, list) else [rays])]
+    counts = [len(r) for r in draws]
+    draws = [_mi_ray(r) for r in draws]
     dr.eval(draws)
     ray = draws[0]
     active = mi.Bool(True)
@@ -194,10 +194,10 @@ def bench_set(scene, accel, rays, repeat: int) -> dict:
         dr.eval(f())
     for i in range(max(1, repeat)):
         j = (i + 1) % len(draws)
-        ray = draws[j]  # noqa: F841 (the queries read it)
+        ray = draws[j]  # the queries read it
         for k, f in fns.items():
             best[k] = max(best.get(k, 0.0), counts[j] / _time(f) / 1e6)
-    ray = draws[0]  # noqa: F841
+    ray = draws[0]  # the statistics' rays
     n = counts[0]
     row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}
     row["ratio_c"] = row["mrays_ours_c"] / row["mrays_mi_c"]
@@ -236,15 +236,14 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
     from trbvh.plugin.accel import TrbvhAccel
     from trbvh.plugin.triangles import scene_triangles
 
-    from .rays import ray_sets
+    from .rays import ray_set_draws
 
     rows = []
     for name, scene in scenes:
         st = scene_triangles(scene)
         bvh = cached_bvh(name, st, width) if st.num_triangles else None
         accel = TrbvhAccel(scene, bvh=bvh, triangles=st, width=width)
-        draws = [ray_sets(scene, st.positions, st.indices, n_rays, j)
-                 for j in range(1 + repeat if fresh else 1)]  # fmt: skip
+        draws = ray_set_draws(scene, st.positions, st.indices, n_rays, 1 + repeat if fresh else 1)
         for s in sets:
             row = {"scene": name, "set": s, "triangles": st.num_triangles}
             row |= bench_set(scene, accel, [d[s] for d in draws], repeat)

@@ -113,3 +113,8 @@ def ray_sets(scene, positions, indices, n: int, draw: int = 0) -> dict[str, np.n
         "diffuse": diffuse_rays(scene, prim, 3 * draw + 1),
         "random": random_rays(positions, indices, n, 3 * draw + 2),
     }
+
+
+def ray_set_draws(scene, positions, indices, n: int, count: int) -> list[dict[str, np.ndarray]]:
+    """``count`` draws of ``ray_sets`` (draw 0 first): the benchmarks' ``--fresh`` runs."""
+    return [ray_sets(scene, positions, indices, n, j) for j in range(count)]
