@@ -79,7 +79,22 @@ def queue_chunk(n: int) -> int:
     return max(1, min(chunk, n // (CHUNKS_PER_LANE * lanes)))
 
 
-def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
+def full_lanes() -> int:
+    """Persistent lanes of a batch of at least this many rays (fewer rays, a lane each)."""
+    return tv.LLVM_BLOCK * max(1, dr.thread_count())
+
+
+def _batch_width(T: tv._Types, res: list, rays0) -> list:
+    """The first ``dr.width(rays0)`` slots of ``res``, read in a kernel that also reads
+    ``rays0`` (its low bit, always set with ``| 1``): a replayed recording sizes a kernel
+    from the inputs it reads, and one that read only ``res`` and an ``arange`` would keep
+    the recorded width (docs/platform-findings.md)."""
+    i = dr.arange(T.UInt32, dr.width(rays0))
+    live = (rays0 | 1) != 0
+    return [dr.gather(T.UInt64, r, i, live) for r in res]
+
+
+def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True, queue=None):
     """The persistent-lane loop (module docstring) on the rays (o, d, tmin, tmax):
     returns (t, ref, u, v). The queue is one counter (``dr.scatter_inc``); a lane claims
     ``queue_chunk`` consecutive rays at a time and traces them one after another. Which
@@ -88,7 +103,13 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     ``traverse._ray_ok`` refuses), results come out as 2 x UInt64, so a swap costs 6
     memory operations; it is a symbolic ``if``, skipped by packets in which no lane has
     finished. Each trip then takes one combined triangle + node step
-    (``traverse.OPTS["persistent_step"]``, ``traverse._combined_step``)."""
+    (``traverse.OPTS["persistent_step"]``, ``traverse._combined_step``).
+
+    ``queue``: None, or (``n``, ``size``) for a recording that serves every batch of at
+    least ``full_lanes()`` rays up to ``size``: the queue length ``n`` (an opaque UInt32
+    of one element, the ray count) is then a kernel input instead of a literal, and the
+    results are written to ``size`` slots and read back at the batch's own width
+    (``_batch_width``), so a recording keyed on ``size`` replays at any such count."""
     T = tv._wide_types(wb, o)
     wd = tv._WideData(T, wb, any_hit, persistent=True)
     adaptive = tv.adaptive_scaling(wb)
@@ -97,13 +118,15 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
     f.append(dr.select(T.Bool(active), T.Float(tmax), dr.nan) + dr.zeros(T.Float, n))
     # Structure of arrays: packing is one element-wise kernel, no scatter.
     rays = [_pack(T, f[2 * j], f[2 * j + 1]) for j in range(4)]
-    res = [dr.zeros(T.UInt64, n), dr.zeros(T.UInt64, n)]
-    dr.eval(rays, res)
+    # Every ray below the queue length is written once (a NaN tmax too): no memset.
+    size, end_n = (n, n) if queue is None else (queue[1], queue[0])
+    res = [dr.empty(T.UInt64, size), dr.empty(T.UInt64, size)]
+    dr.eval(rays)
     # Dr.Jit's LLVM backend makes one block per thread for kernels of up to 2 * LLVM_BLOCK
     # lanes per thread and runs a block's packets one after another: the first packet of
     # each block drains the shared queue and the others find it empty, so each thread
     # gets one persistent packet.
-    lanes = max(1, min(n, tv.LLVM_BLOCK * max(1, dr.thread_count())))
+    lanes = min(n, full_lanes())
     counter = dr.zeros(T.UInt32, 1)
     zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
     idle = tv._Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
@@ -120,7 +143,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         claim = done & (nxt >= end)
         base = dr.scatter_inc(counter, zero, claim) * chunk
         nxt = dr.select(claim, base, nxt)
-        end = dr.select(claim, dr.minimum(base + chunk, n), end)
+        end = dr.select(claim, dr.minimum(base + chunk, end_n), end)
         load = done & (nxt < end)
         g = []
         for j in range(4):
@@ -137,7 +160,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         return (done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs)
 
     def cond(rid, nxt, *rest):
-        return (rid != tv.NONE) | (nxt < n)
+        return (rid != tv.NONE) | (nxt < end_n)
 
     period = int(tv.OPTS["swap_every"])
     if period < 1 or period & (period - 1):
@@ -168,5 +191,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True):
         return (rid, nxt, end, cur, sp, stack, tc, te, t, ref, u, v, trip + 1, *rs)
 
     dr.while_loop(state, cond, body, label=f"trbvh_persistent_w{wd.w}")
+    if queue is not None:
+        res = _batch_width(T, res, rays[0])
     (t, ref), (u, v) = tv._split64(T, res[0]), tv._split64(T, res[1])
     return T, (t, dr.reinterpret_array(T.UInt32, ref), u, v)

@@ -689,12 +689,13 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     if not replays:
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     else:
-        key = (loop, any_hit, counters, k, tuple(OPTS.items()), dr.width((o, d, tmin, tmax)),
-               dr.thread_count(), wb.width, wb.stack_bound, wb.num_triangles,
-               tuple(wb.bounds_lo), tuple(wb.bounds_hi), fold)  # fmt: skip
+        width, queue = _batch_key(loop, _wide_types(wb, o), dr.width((o, d, tmin, tmax)))
+        key = (loop, any_hit, counters, k, tuple(OPTS.items()), width, dr.thread_count(),
+               wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
+               tuple(wb.bounds_hi), fold)  # fmt: skip
         arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64,
                   wb.root, wb.level1)  # fmt: skip
-        out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active)
+        out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active, queue)
         first = out["hit"] if fold else out.get("ref")
         ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
     if loop == "packets":  # its stray rays, compacted by a count read back: outside
@@ -702,6 +703,22 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     if hit_only and not fold:
         ans = (ans[0] != NONE, *ans[1:])
     return ans
+
+
+def _batch_key(loop: str, T: _Types, n: int) -> tuple:
+    """(the batch's part of a ``_wide_query`` recording key, the persistent lanes'
+    ``queue``) for ``n`` rays. Full batches of persistent lanes (at least
+    ``persistent.full_lanes()`` rays) are keyed on their power-of-two size class, with the
+    count as an input, and the plain loop on nothing (its kernels read the rays, so a
+    replay follows their width): a renderer's next bounce, whose ray count is new, then
+    replays instead of recording (tens of ms). The packet loop's lane count is a literal."""
+    if loop == "plain":
+        return None, None
+    if loop == "persistent" and n >= _late("persistent").full_lanes():
+        size = size_class(n)
+        chunk = _late("persistent").queue_chunk(n)
+        return ("queue", size, chunk), (dr.opaque(T.UInt32, n), size)
+    return n, None
 
 
 def _replays(*inputs) -> bool:
@@ -721,7 +738,7 @@ def _frozen(fn):
     return frozen(fn)
 
 
-def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
+def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, queue) -> dict:
     """The body ``_wide_query`` records: its answer's arrays by name (a frozen function
     returns arrays, not None), so the answer is finished in the loop's kernel."""
     from .wide import WideBvh
@@ -731,7 +748,7 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
     # A tree of the recording's own (its report dict is no part of any key).
     wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi,
                  root=root, level1=level1)  # fmt: skip
-    ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
+    ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active, queue)
     if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
         ans = (ans[0] != NONE, *ans[1:])
     names = ("hit" if fold else "ref", "nodes", "tris")
@@ -740,14 +757,14 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
 
 
 def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
-                 active):  # fmt: skip
-    """``_wide_query``'s answer, traced here."""
+                 active, queue=None):  # fmt: skip
+    """``_wide_query``'s answer, traced here (``queue``: ``_batch_key``'s)."""
     if loop == "packets":
         T, (t, ref, u, v) = _late("packets").trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
         counts = None
     elif loop == "persistent":
         T, (t, ref, u, v) = _late("persistent").trace_persistent(
-            wb, o, d, tmin, tmax, any_hit, active
+            wb, o, d, tmin, tmax, any_hit, active, queue
         )
         counts = None
     else:

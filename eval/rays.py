@@ -27,12 +27,20 @@ def _pack(o: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def _mi_ray(rays: np.ndarray):
+    """``rays`` as an evaluated ``mi.Ray3f`` whose arrays a kernel wrote, as a renderer's
+    rays are: one upload, then one gather kernel. Arrays made from numpy buffers directly
+    carry their buffers' alignment into every ``dr.freeze`` key, so each new draw could
+    record the queries again, which a renderer's rays never do
+    (docs/platform-findings.md)."""
+    import drjit as dr
     import mitsuba as mi
 
-    return mi.Ray3f(
-        mi.Point3f(*(mi.Float(rays[:, k]) for k in range(3))),
-        mi.Vector3f(*(mi.Float(rays[:, 3 + k]) for k in range(3))),
-    )
+    flat = mi.Float(np.ascontiguousarray(rays[:, :6]).ravel())
+    i = dr.arange(mi.UInt32, len(rays)) * 6
+    col = [dr.gather(mi.Float, flat, i + k) for k in range(6)]
+    ray = mi.Ray3f(mi.Point3f(*col[:3]), mi.Vector3f(*col[3:]))
+    dr.eval(ray)
+    return ray
 
 
 def primary_rays(scene, n: int, seed: int = 0) -> np.ndarray:

@@ -735,3 +735,53 @@ def test_replayed_loops_follow_each_call(monkeypatch):
     assert frozen.n_recordings == recordings  # replayed, not recorded
     for a, b in zip(traced, replayed, strict=True):
         assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b, strict=True))
+
+
+def _kernel_made(rays: np.ndarray, active: np.ndarray) -> tuple:
+    """(o, d, tmin, tmax, active) that a kernel wrote (gathers from one upload), as a
+    renderer's rays are. Arrays made from numpy buffers are mapped, not copied, and a
+    ``dr.freeze`` recording keys on whether each input is 64-byte aligned, so fresh
+    numpy-made rays may record again (docs/platform-findings.md)."""
+    table = np.concatenate([rays, active[:, None]], 1).astype(np.float32)
+    flat, i = Float(table.ravel()), dr.arange(UInt32, len(rays)) * 9
+    f = [dr.gather(Float, flat, i + k) for k in range(9)]
+    out = (Array3f(*f[:3]), Array3f(*f[3:6]), f[6], f[7], f[8] > 0.5)
+    dr.eval(out)
+    return out
+
+
+def test_full_batches_replay_at_new_ray_counts(monkeypatch):
+    """A renderer's next bounce has another ray count: full batches of persistent lanes
+    (``persistent.full_lanes()`` rays or more) replay one recording per power-of-two size
+    class, and the plain loop one for every count (``traverse._batch_key``), answering as
+    a traced call does. Batches below a full set of lanes still record per count."""
+    rng = np.random.default_rng(23)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 600)), 4)
+    lanes = persistent.full_lanes()
+    counts = [lanes + 1000, lanes + 3000, lanes + 2000]  # one class: below 2 * lanes
+    frozen = traverse._frozen(traverse._wide_replayed)
+
+    def answers(n: int, freeze: str) -> list:
+        *args, act = _kernel_made(*_persistent_case(np.random.default_rng(n), n))
+        _opts(monkeypatch, freeze=freeze)
+        h = traverse.intersect(wb, *args, active=act)
+        occ = traverse.occluded(wb, *args, active=act)
+        return [x.numpy() for x in (h.t, h.prim, h.u, h.v, occ)]
+
+    for lane_mode in ("1", "0"):  # persistent lanes, the plain loop
+        _opts(monkeypatch, persistent=lane_mode, packets="0")
+        answers(counts[0], "1")
+        answers(counts[0], "1")  # a recording's second call may record once more
+        before = frozen.n_recordings
+        for n in counts[1:]:
+            replayed = answers(n, "1")
+            traced = answers(n, "0")
+            assert len(replayed[0]) == n
+            for x, y in zip(traced, replayed, strict=True):
+                assert np.array_equal(x, y, equal_nan=True)
+        assert frozen.n_recordings == before, lane_mode  # replayed at the new counts
+    _opts(monkeypatch, persistent="1")
+    before = frozen.n_recordings
+    answers(lanes // 2, "1")
+    answers(lanes // 2 + 7, "1")
+    assert frozen.n_recordings > before  # small batches: keyed on their count
