@@ -10,7 +10,9 @@ in the same process, alternating ours and theirs ``--repeat`` times and keeping 
 one's best (the machine is shared: ratios are what count, absolute Mrays/s are noisy).
 ``--fresh``: every timed run traces a new draw of each set (``rays.ray_sets``), which
 no query has seen, as a renderer's next frame would be, instead of the same rays again
-(whose recorded loops, ``traverse._wide_query``, then all replay).
+(whose recorded loops, ``traverse._wide_query``, then all replay); each query's rate is
+then the median of its runs, not the best: a frame's typical cost, with whatever it
+records or compiles, which a best run would hide.
 Both calls return Mitsuba types (``PreliminaryIntersection3f`` / ``Bool``), so per-call
 overheads of the adapter are part of our time, as they would be in an integrator.
 
@@ -70,7 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(default: the built-in scenes)",
     )
     p.add_argument("--rays", type=int, default=1_000_000, help="rays per set (default 1M)")
-    p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept (>= 1)")
+    p.add_argument(
+        "--repeat", type=int, default=3, help="timed runs each, best kept (--fresh: median; >= 1)"
+    )
     p.add_argument("--fresh", action="store_true", help="a new draw of the rays every timed run")
     p.add_argument("--sets", default="primary,diffuse,random", help="comma-separated ray sets")
     p.add_argument(
@@ -158,6 +162,13 @@ def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
     return float(iters.mean() / per_packet) if per_packet > 0 else 1.0
 
 
+def run_rate(rates: list, fresh: bool) -> float:
+    """A query's rate from its timed runs: the best on the same rays (the machine is
+    shared; the best run is the least disturbed), the median on fresh draws (each run
+    is a new frame, and its recordings are part of what it costs)."""
+    return float(np.median(rates)) if fresh else max(rates)
+
+
 def bench_set(scene, accel, draws: list, repeat: int) -> dict:
     """One ray set through both accels: Mrays/s and statistics (see the module docstring).
     ``draws``: arrays of the set's rays, one (the same rays every run) or more (the
@@ -188,7 +199,7 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
     def theirs_a():
         return scene.ray_test(ray, active=active)
 
-    best = {}  # the best rate of each query, Mrays/s
+    rates = {}  # each query's rates of the timed runs, Mrays/s
     fns = {"ours_c": ours_c, "mi_c": theirs_c, "ours_a": ours_a, "mi_a": theirs_a}
     for f in fns.values():  # warm-up: kernel compilation / cache load
         dr.eval(f())
@@ -196,7 +207,8 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
         j = (i + 1) % len(draws)
         ray = draws[j]  # the queries read it
         for k, f in fns.items():
-            best[k] = max(best.get(k, 0.0), counts[j] / _time(f) / 1e6)
+            rates.setdefault(k, []).append(counts[j] / _time(f) / 1e6)
+    best = {k: run_rate(r, len(draws) > 1) for k, r in rates.items()}
     ray = draws[0]  # the statistics' rays
     n = counts[0]
     row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}
@@ -391,7 +403,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
     else:
         print(table(rows))
-        fresh = "; a new draw of rays every timed run" if args.fresh else ""
+        fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
         print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}{fresh}; "
               f"{machine.describe()}")  # fmt: skip
         if width:

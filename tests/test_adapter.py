@@ -459,3 +459,14 @@ def test_fresh_draws_are_timed_one_per_run(cmd, capsys, monkeypatch):
     assert cli.main(args) == 0
     assert "a new draw of rays every" in capsys.readouterr().out
     assert seeds == [2, 5, 8, 11]
+
+
+def test_fresh_draws_report_the_median_run():
+    """On the same rays a query's rate is its best run; on fresh draws the median run, so a
+    draw that records or compiles counts as a renderer's frame would pay it."""
+    from trbvh.eval.cmd_bench_trace import run_rate
+
+    runs = [10.0, 2.0, 9.0]  # the second run paid a recording
+    assert run_rate(runs, fresh=False) == 10.0
+    assert run_rate(runs, fresh=True) == 9.0
+    assert run_rate([10.0, 2.0, 3.0], fresh=True) == 3.0
