@@ -681,8 +681,8 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     count (a 64-ray query on conference: 2.4-3.1 ms, Embree's 0.02 ms;
     docs/platform-findings.md). The recording is keyed on everything the traced code
     reads as a Python value: the loop, the options (``OPTS``), the tree's scalars, the
-    ray count (the persistent lanes' queue length is a literal) and the thread count
-    (their lane count)."""
+    batch's part (``_batch_key``: none for the plain loop, a size class for full batches
+    of persistent lanes, else the ray count) and the thread count (their lane count)."""
     replays = _replays(o, d, tmin, tmax)
     # Not for the packet loop: its stray rays are scattered back by reference.
     fold = hit_only and replays and loop != "packets"
