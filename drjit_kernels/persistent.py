@@ -126,7 +126,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True, queue=Non
     # lanes per thread and runs a block's packets one after another: the first packet of
     # each block drains the shared queue and the others find it empty, so each thread
     # gets one persistent packet.
-    lanes = min(n, full_lanes())
+    lanes = max(1, min(n, full_lanes()))
     counter = dr.zeros(T.UInt32, 1)
     zero, fz = dr.zeros(T.UInt32, lanes), dr.zeros(T.Float, lanes)
     idle = tv._Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants

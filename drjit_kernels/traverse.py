@@ -481,7 +481,30 @@ def ray_order(bvh, o, d):
     return dr.argsort(key)
 
 
+def _empty(*inputs) -> bool:
+    """Whether a query has no rays: one of its per-ray inputs has no element (a renderer's
+    pass can run dry), which the loops cannot trace (a frozen replay of them aborts)."""
+    for v in inputs:
+        parts = v if isinstance(v, (list, tuple)) or dr.depth_v(v) > 1 else (v,)
+        if any(dr.is_array_v(x) and dr.width(x) == 0 for x in parts):
+            return True
+    return False
+
+
+def _no_rays(bvh, o, counters: bool, any_hit: bool):
+    """The answer of a query without rays: arrays of no element, of the query's types."""
+    Float = type(o[0]) if dr.is_array_v(o[0]) else dr.float32_array_t(type(bvh.node_child))
+    UInt32, Bool = dr.uint32_array_t(Float), dr.mask_t(Float)
+    count = UInt32() if counters else None
+    if any_hit:
+        return (Bool(), count, count) if counters else Bool()
+    return Hit(Float(), UInt32(), Float(), Float(), Bool(), count, count, count, count)
+
+
 def intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hit:
+    """The closest hit in ``[tmin, tmax)`` of every ray (a ``Hit``)."""
+    if _empty(o, d, tmin, tmax, active):
+        return _no_rays(bvh, o, counters, False)
     if sorts_rays(bvh):
         return _sorted_intersect(bvh, o, d, tmin, tmax, counters, active)
     return _intersect(bvh, o, d, tmin, tmax, counters, active)
@@ -578,6 +601,8 @@ def _hit(T: _Types, bvh, t, ref, u, v, counts: tuple | None) -> Hit:
 
 def occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
     """Any hit in ``[tmin, tmax)``: returns Bool, or (Bool, nodes, tris) with counters."""
+    if _empty(o, d, tmin, tmax, active):
+        return _no_rays(bvh, o, counters, True)
     if sorts_rays(bvh):
         perm = ray_order(bvh, o, d)
         oo, dd, t0, t1, act = _gather_rays(perm, o, d, tmin, tmax, active)

@@ -785,3 +785,25 @@ def test_full_batches_replay_at_new_ray_counts(monkeypatch):
     answers(lanes // 2, "1")
     answers(lanes // 2 + 7, "1")
     assert frozen.n_recordings > before  # small batches: keyed on their count
+
+
+@pytest.mark.parametrize("freeze", ["0", "1"])
+def test_queries_without_rays_answer_empty(monkeypatch, freeze):
+    """A batch without rays (a renderer's pass that ran dry) answers arrays of no
+    element, on binary and wide trees, in every loop, with and without counters; a frozen
+    replay of a loop on no rays used to abort the process."""
+    rng = np.random.default_rng(29)
+    binary = median_split_bvh(*soup(rng, 300))
+    e = Float([])
+    empty_o = (Array3f(e, e, e), Array3f(e, e, e))
+    for bvh in (binary, wide.collapse(binary, 4), wide.collapse(binary, 8)):
+        for lanes in ("1", "0"):
+            _opts(monkeypatch, freeze=freeze, persistent=lanes, packets="0")
+            for o, d, t0, t1 in ((*empty_o, e, e), (*empty_o, Float(0.0), Float(np.inf))):
+                h = traverse.intersect(bvh, o, d, t0, t1)
+                assert [dr.width(x) for x in (h.t, h.prim, h.u, h.v, h.valid)] == [0] * 5
+                assert dr.width(traverse.occluded(bvh, o, d, t0, t1)) == 0
+                hit, nodes, tris = traverse.occluded(bvh, o, d, t0, t1, counters=True)
+                assert (dr.width(hit), dr.width(nodes), dr.width(tris)) == (0, 0, 0)
+                assert isinstance(hit, Bool)
+                assert dr.width(traverse.intersect(bvh, o, d, t0, t1, counters=True).nodes) == 0
