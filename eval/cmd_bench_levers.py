@@ -3,7 +3,8 @@
 ``traverse.OPTS`` holds the switches (loop structure, persistent lanes, any-hit child
 order, quantised nodes, ray sorting...). Each variant is a comma-separated list of
 ``key=value`` overrides (an empty string: the defaults). For every ray set, Mitsuba's
-queries and every variant run ``--repeat`` times in turn, the best of each kept, so all
+queries and every variant run ``--repeat`` times in turn, the best of each kept (with
+``--fresh`` the median, as in ``bench-trace``), so all
 variants see the same machine state; ratios are to Mitsuba's time in the same run.
 ``--clock cpu`` times process CPU time instead of wall time: steadier when other jobs share
 the machine (it sums all threads, Embree's included). ``--clock kernels`` sums the
@@ -13,7 +14,8 @@ gaps between kernels that wall time adds. Every variant's hits are checked
 against the first variant's (``diff`` = rays whose t or occlusion differ).
 ``--fresh``: every timed run traces a new draw of the ray set, of the same kind and
 count (``rays.ray_sets``), never traced before: what a renderer sees from one frame to
-the next, where the same rays every run let every recording replay.
+the next, where the same rays every run let every recording replay; the median run is
+reported.
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("variants", nargs="*", default=[""], help="key=value[,key=value] each")
     p.add_argument("--sets", default="primary,diffuse,random", help="comma-separated ray sets")
     p.add_argument("--rays", type=int, default=1_000_000, help="rays per set")
-    p.add_argument("--repeat", type=int, default=3, help="timed runs each, best kept")
+    p.add_argument(
+        "--repeat", type=int, default=3, help="timed runs each, best kept (--fresh: median)"
+    )
     p.add_argument("--clock", choices=("wall", "cpu", "kernels"), default="wall")
     p.add_argument("--fresh", action="store_true", help="a new draw of the rays every run")
     p.set_defaults(func=run)
@@ -47,15 +51,17 @@ def _parse(variant: str, opts: dict) -> dict:
 
 
 def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> dict:
-    """Best time of Mitsuba's and of every variant's queries on the rays of ``draws`` (one
-    array: the same rays every run; more: the first for the warm-up, then a new one
-    every run), and each variant's disagreements with the first one on the first draw:
-    {(who, 'c'|'a'): s, ('diff', v): n}. ``clock``: a timer (seconds), or None to sum
+    """Time of Mitsuba's and of every variant's queries on the rays of ``draws`` (one
+    array: the same rays every run, the best run; more: the first for the warm-up, then
+    a new one every run, the median run: ``cmd_bench_trace.pick_run``), and each
+    variant's disagreements with the first one on the first draw: {(who, 'c'|'a'): s,
+    ('diff', v): n}. ``clock``: a timer (seconds), or None to sum
     the query's kernel times."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
+    from .cmd_bench_trace import pick_run
     from .rays import _mi_ray
 
     on = mi.Bool(True)
@@ -89,15 +95,16 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
         got = [np.asarray(q()) for q in ours.values()]
         ref = ref or got
         out["diff", v] = sum(int(np.sum(a != b)) for a, b in zip(got, ref, strict=True))
+    times = {}
     for i in range(max(1, repeat)):
         ray = rays[(i + 1) % len(rays)]  # the lambdas read it
         for k, fn in theirs.items():
-            out["mi", k] = min(out.get(("mi", k), np.inf), timed(fn))
+            times.setdefault(("mi", k), []).append(timed(fn))
         for v, opts in variants.items():
             traverse.OPTS.update(opts)
             for k, fn in ours.items():
-                out[v, k] = min(out.get((v, k), np.inf), timed(fn))
-    return out
+                times.setdefault((v, k), []).append(timed(fn))
+    return out | {key: pick_run(t, len(rays) > 1, best=min) for key, t in times.items()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -140,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         traverse.OPTS.clear()
         traverse.OPTS.update(base)
         dr.set_flag(dr.JitFlag.KernelHistory, history)
-    fresh = "; a new draw of rays every run" if args.fresh else ""
+    fresh = "; a new draw of rays every run, median run" if args.fresh else ""
     print(f"\nclock: {args.clock}{fresh}; ratio = Mitsuba's time / ours (same run); threads: "
           f"{dr.thread_count()}; {machine.describe()}")  # fmt: skip
     return 0

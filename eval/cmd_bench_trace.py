@@ -162,11 +162,12 @@ def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
     return float(iters.mean() / per_packet) if per_packet > 0 else 1.0
 
 
-def run_rate(rates: list, fresh: bool) -> float:
-    """A query's rate from its timed runs: the best on the same rays (the machine is
-    shared; the best run is the least disturbed), the median on fresh draws (each run
-    is a new frame, and its recordings are part of what it costs)."""
-    return float(np.median(rates)) if fresh else max(rates)
+def pick_run(values: list, fresh: bool, best=max) -> float:
+    """A query's figure from its timed runs (rates, or times with ``best=min``): the best
+    on the same rays (the machine is shared; the best run is the least disturbed), the
+    median on fresh draws (each run is a new frame, and its recordings are part of what
+    it costs). Both benchmarks' rule."""
+    return float(np.median(values)) if fresh else best(values)
 
 
 def bench_set(scene, accel, draws: list, repeat: int) -> dict:
@@ -208,7 +209,7 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
         ray = draws[j]  # the queries read it
         for k, f in fns.items():
             rates.setdefault(k, []).append(counts[j] / _time(f) / 1e6)
-    best = {k: run_rate(r, len(draws) > 1) for k, r in rates.items()}
+    best = {k: pick_run(r, len(draws) > 1) for k, r in rates.items()}
     ray = draws[0]  # the statistics' rays
     n = counts[0]
     row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}

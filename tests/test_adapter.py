@@ -463,10 +463,14 @@ def test_fresh_draws_are_timed_one_per_run(cmd, capsys, monkeypatch):
 
 def test_fresh_draws_report_the_median_run():
     """On the same rays a query's rate is its best run; on fresh draws the median run, so a
-    draw that records or compiles counts as a renderer's frame would pay it."""
-    from trbvh.eval.cmd_bench_trace import run_rate
+    draw that records or compiles counts as a renderer's frame would pay it; one rule for
+    both benchmarks (bench-levers picks among times)."""
+    from trbvh.eval.cmd_bench_trace import pick_run
 
     runs = [10.0, 2.0, 9.0]  # the second run paid a recording
-    assert run_rate(runs, fresh=False) == 10.0
-    assert run_rate(runs, fresh=True) == 9.0
-    assert run_rate([10.0, 2.0, 3.0], fresh=True) == 3.0
+    assert pick_run(runs, fresh=False) == 10.0
+    assert pick_run(runs, fresh=True) == 9.0
+    assert pick_run([10.0, 2.0, 3.0], fresh=True) == 3.0
+    times = [0.1, 0.5, 0.11]  # bench-levers: times, the least the best
+    assert pick_run(times, fresh=False, best=min) == 0.1
+    assert pick_run(times, fresh=True, best=min) == 0.11
