@@ -84,6 +84,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="BVH width traced: 0 = binary TRBVH, 4 or 8 = its wide collapse "
         "(default: the adapter's, trbvh.plugin.accel.DEFAULT_WIDTH)",
     )
+    p.add_argument(
+        "--split",
+        choices=("off", "on", "auto"),
+        default="off",
+        help="triangle pre-splitting of our build (BuildConfig.split; default off, the "
+        "builder's default; Mitsuba's Embree build uses spatial splits)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON rows instead of Markdown")
     p.set_defaults(func=run)
 
@@ -114,19 +121,22 @@ def load_scenes(paths: list[str]) -> list[tuple[str, object]]:
     return out
 
 
-def cached_bvh(key: str, triangles, width: int = 0):
+def cached_bvh(key: str, triangles, width: int = 0, split: str = "off"):
     """The BVH of ``key`` built once per process: binary (``width`` 0) or its ``width``-ary
-    collapse (``trbvh.drjit_kernels.wide``)."""
-    if (key, 0) not in _BVH_CACHE:
+    collapse (``trbvh.drjit_kernels.wide``); ``split``: the build's triangle pre-splitting
+    (``BuildConfig.split``: off, on, auto)."""
+    if (key, 0, split) not in _BVH_CACHE:
+        from trbvh.drjit_kernels.build import BuildConfig
         from trbvh.plugin.accel import default_builder
 
-        _BVH_CACHE[key, 0] = default_builder()(triangles.positions, triangles.indices)
-    if (key, width) not in _BVH_CACHE:
+        config = None if split == "off" else BuildConfig(split=split)
+        _BVH_CACHE[key, 0, split] = default_builder(config)(triangles.positions, triangles.indices)
+    if (key, width, split) not in _BVH_CACHE:
         from trbvh.drjit_kernels.wide import collapse, quantisable
 
         q = traverse_opts()["quantised"] != "0" and quantisable(width)
-        _BVH_CACHE[key, width] = collapse(_BVH_CACHE[key, 0], width, quantised=q)
-    return _BVH_CACHE[key, width]
+        _BVH_CACHE[key, width, split] = collapse(_BVH_CACHE[key, 0, split], width, quantised=q)
+    return _BVH_CACHE[key, width, split]
 
 
 def traverse_opts() -> dict:
@@ -243,9 +253,9 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
 
 
 def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int = 0, log=None,
-                 fresh: bool = False):  # fmt: skip
+                 fresh: bool = False, split: str = "off"):  # fmt: skip
     """Rows of the table for ``scenes`` = [(name, mi.Scene)]; ``fresh``: a new draw of
-    the rays every timed run (``bench_set``)."""
+    the rays every timed run (``bench_set``); ``split``: the build's pre-splitting."""
     from trbvh.plugin.accel import TrbvhAccel
     from trbvh.plugin.triangles import scene_triangles
 
@@ -254,7 +264,7 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
     rows = []
     for name, scene in scenes:
         st = scene_triangles(scene)
-        bvh = cached_bvh(name, st, width) if st.num_triangles else None
+        bvh = cached_bvh(name, st, width, split) if st.num_triangles else None
         accel = TrbvhAccel(scene, bvh=bvh, triangles=st, width=width)
         draws = ray_set_draws(scene, st.positions, st.indices, n_rays, 1 + repeat if fresh else 1)
         for s in sets:
@@ -397,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
     if width not in (0, 2, 4, 8, 16):
         raise ValueError(f"--width must be 0 (binary), 2, 4, 8 or 16, got {width}")
     rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width,
-                        fresh=args.fresh)  # fmt: skip
+                        fresh=args.fresh, split=args.split)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
     if args.json:
@@ -405,7 +415,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(table(rows))
         fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
-        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}{fresh}; "
+        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
+              f"split: {args.split}{fresh}; "
               f"{machine.describe()}")  # fmt: skip
         if width:
             print()

@@ -396,6 +396,21 @@ def test_bench_trace_cli_rows(capsys):
     assert machine.describe() in capsys.readouterr().out  # the Markdown footer names the CPU
 
 
+def test_bench_trace_split_traces_the_pre_split_tree(capsys):
+    from trbvh.eval import cmd_bench_trace as bt
+
+    args = ["bench-trace", "cornell-box", "--rays", "2000", "--repeat", "1", "--split", "on"]
+    assert cli.main([*args, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 3 and all(r["hit_agree"] >= 0.999 for r in rows)
+    binary = bt._BVH_CACHE["cornell-box", 0, "on"]
+    assert binary.report["split"] == "on"
+    assert binary.num_refs > binary.num_triangles  # pieces of split triangles
+    assert ("cornell-box", 4, "on") in bt._BVH_CACHE  # the tree traced: its collapse
+    assert cli.main(args) == 0
+    assert "split: on" in capsys.readouterr().out
+
+
 def test_bench_levers_cli(capsys):
     args = ["bench-levers", "cornell-box", "", "persistent=1,any_order=near", "quantised=1",
             "--rays", "2000", "--repeat", "1", "--sets", "random", "--clock", "cpu"]  # fmt: skip
