@@ -5,7 +5,8 @@ order, quantised nodes, ray sorting...). Each variant is a comma-separated list 
 ``key=value`` overrides (an empty string: the defaults). For every ray set, Mitsuba's
 queries and every variant run ``--repeat`` times in turn, the best of each kept (with
 ``--fresh`` the median, as in ``bench-trace``), so all
-variants see the same machine state; ratios are to Mitsuba's time in the same run.
+variants see the same machine state; ratios are to Mitsuba's time in the same run (the
+faster of its two ``coherent`` flags, as in ``bench-trace``).
 ``--clock cpu`` times process CPU time instead of wall time: steadier when other jobs share
 the machine (it sums all threads, Embree's included). ``--clock kernels`` sums the
 execution times of the kernels a query launched (``dr.kernel_history``; Mitsuba's kernel
@@ -72,10 +73,12 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
         "c": lambda: acc.ray_intersect_preliminary(ray, on).t,
         "a": lambda: acc.ray_test(ray, on),
     }
-    theirs = {
-        "c": lambda: scene.ray_intersect_preliminary(ray, active=on).t,
-        "a": lambda: scene.ray_test(ray, active=on),
-    }
+    # Both of Mitsuba's coherent flags; its time is the faster one's (as in bench-trace's
+    # anchor, ``cmd_bench_trace.mitsuba_anchor``).
+    theirs = {}
+    for f in (False, True):
+        theirs["c", f] = lambda f=f: scene.ray_intersect_preliminary(ray, mi.Bool(f), on).t
+        theirs["a", f] = lambda f=f: scene.ray_test(ray, mi.Bool(f), on)
 
     def timed(fn) -> float:
         dr.sync_thread()
@@ -99,12 +102,15 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     for i in range(max(1, repeat)):
         ray = rays[(i + 1) % len(rays)]  # the lambdas read it
         for k, fn in theirs.items():
-            times.setdefault(("mi", k), []).append(timed(fn))
+            times.setdefault(("mi", *k), []).append(timed(fn))
         for v, opts in variants.items():
             traverse.OPTS.update(opts)
             for k, fn in ours.items():
                 times.setdefault((v, k), []).append(timed(fn))
-    return out | {key: pick_run(t, len(rays) > 1, best=min) for key, t in times.items()}
+    out |= {key: pick_run(t, len(rays) > 1, best=min) for key, t in times.items()}
+    for k in ours:
+        out["mi", k] = min(out.pop(("mi", k, f)) for f in (False, True))
+    return out
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,6 +8,9 @@ random rays from outside), the same rays go through
 
 in the same process, alternating ours and theirs ``--repeat`` times and keeping each
 one's best (the machine is shared: ratios are what count, absolute Mrays/s are noisy).
+Mitsuba's queries run with both values of their ``coherent`` flag and the faster is the
+anchor (``--coherent best``, ``mitsuba_anchor``): its path tracer traces camera rays
+with ``coherent=True``, under which Embree's closest hits on them run 1.4-2.8x faster.
 ``--fresh``: every timed run traces a new draw of each set (``rays.ray_sets``), which
 no query has seen, as a renderer's next frame would be, instead of the same rays again
 (whose recorded loops, ``traverse._wide_query``, then all replay); each query's rate is
@@ -90,6 +93,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="off",
         help="triangle pre-splitting of our build (BuildConfig.split; default off, the "
         "builder's default; Mitsuba's Embree build uses spatial splits)",
+    )
+    p.add_argument(
+        "--coherent",
+        choices=tuple(COHERENT_FLAGS),
+        default="best",
+        help="Mitsuba's coherent flag: best (default: both timed, the faster one is the "
+        "anchor; Mitsuba's path tracer passes True for camera rays), off, on",
     )
     p.add_argument("--json", action="store_true", help="print JSON rows instead of Markdown")
     p.set_defaults(func=run)
@@ -180,10 +190,27 @@ def pick_run(values: list, fresh: bool, best=max) -> float:
     return float(np.median(values)) if fresh else best(values)
 
 
-def bench_set(scene, accel, draws: list, repeat: int) -> dict:
+COHERENT_FLAGS = {"best": (False, True), "off": (False,), "on": (True,)}
+
+
+def mitsuba_anchor(row: dict, query: str, flags: tuple) -> None:
+    """Mitsuba's rate for ``query`` ("c" or "a") in ``row``: the faster of its timed
+    ``coherent`` flags (``mrays_mi_{query}_coh{0,1}``), and which flag that was. Mitsuba's
+    path tracer traces its camera rays with ``coherent=True`` (Embree's coherent packet
+    mode: 1.4-2.8x faster closest hits on camera rays here, slower on incoherent ones)
+    and every later bounce with ``False``; the anchor takes whichever Embree runs faster
+    on these rays."""
+    timed = {f: row[f"mrays_mi_{query}_coh{int(f)}"] for f in flags}
+    flag = max(timed, key=timed.get)
+    row[f"mrays_mi_{query}"], row[f"mi_{query}_coherent"] = timed[flag], flag
+
+
+def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best") -> dict:
     """One ray set through both accels: Mrays/s and statistics (see the module docstring).
     ``draws``: arrays of the set's rays, one (the same rays every run) or more (the
-    first for the warm-up and the statistics, then a new one every timed run)."""
+    first for the warm-up and the statistics, then a new one every timed run);
+    ``coherent``: Mitsuba's ``coherent`` flag, "off", "on" or "best" (both timed, the
+    faster kept: ``mitsuba_anchor``)."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
@@ -200,18 +227,22 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
         pi = accel.ray_intersect_preliminary(ray, active)
         return pi.t, pi.prim_index, pi.shape_index, pi.prim_uv
 
-    def theirs_c():
-        pi = scene.ray_intersect_preliminary(ray, active=active)
+    def theirs_c(coherent: bool = False):
+        pi = scene.ray_intersect_preliminary(ray, mi.Bool(coherent), active)
         return pi.t, pi.prim_index, pi.shape_index, pi.prim_uv
 
     def ours_a():
         return accel.ray_test(ray, active)
 
-    def theirs_a():
-        return scene.ray_test(ray, active=active)
+    def theirs_a(coherent: bool = False):
+        return scene.ray_test(ray, mi.Bool(coherent), active)
 
     rates = {}  # each query's rates of the timed runs, Mrays/s
-    fns = {"ours_c": ours_c, "mi_c": theirs_c, "ours_a": ours_a, "mi_a": theirs_a}
+    flags = COHERENT_FLAGS[coherent]
+    fns = {"ours_c": ours_c, "ours_a": ours_a}
+    for f in flags:
+        fns[f"mi_c_coh{int(f)}"] = lambda f=f: theirs_c(f)
+        fns[f"mi_a_coh{int(f)}"] = lambda f=f: theirs_a(f)
     for f in fns.values():  # warm-up: kernel compilation / cache load
         dr.eval(f())
     for i in range(max(1, repeat)):
@@ -223,6 +254,8 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
     ray = draws[0]  # the statistics' rays
     n = counts[0]
     row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}
+    mitsuba_anchor(row, "c", flags)
+    mitsuba_anchor(row, "a", flags)
     row["ratio_c"] = row["mrays_ours_c"] / row["mrays_mi_c"]
     row["ratio_a"] = row["mrays_ours_a"] / row["mrays_mi_a"]
     # Agreement of the closest-hit t with Embree (a sanity check, not a test).
@@ -253,9 +286,10 @@ def bench_set(scene, accel, draws: list, repeat: int) -> dict:
 
 
 def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int = 0, log=None,
-                 fresh: bool = False, split: str = "off"):  # fmt: skip
+                 fresh: bool = False, split: str = "off", coherent: str = "best"):  # fmt: skip
     """Rows of the table for ``scenes`` = [(name, mi.Scene)]; ``fresh``: a new draw of
-    the rays every timed run (``bench_set``); ``split``: the build's pre-splitting."""
+    the rays every timed run, ``coherent``: Mitsuba's flag (``bench_set``); ``split``: the
+    build's pre-splitting."""
     from trbvh.plugin.accel import TrbvhAccel
     from trbvh.plugin.triangles import scene_triangles
 
@@ -269,7 +303,7 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
         draws = ray_set_draws(scene, st.positions, st.indices, n_rays, 1 + repeat if fresh else 1)
         for s in sets:
             row = {"scene": name, "set": s, "triangles": st.num_triangles}
-            row |= bench_set(scene, accel, [d[s] for d in draws], repeat)
+            row |= bench_set(scene, accel, [d[s] for d in draws], repeat, coherent)
             rows.append(row)
             if log:
                 log(row)
@@ -366,18 +400,23 @@ def bound_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _flags(row: dict) -> str:
+    """The ``coherent`` flags of Mitsuba's anchors in ``row`` (``mitsuba_anchor``)."""
+    return " / ".join("on" if row.get(f"mi_{q}_coherent") else "off" for q in "ca")
+
+
 def table(rows: list[dict]) -> str:
     head = (
         "| scene | rays | closest ours Mrays/s | Mitsuba | ratio | any-hit ours | Mitsuba "
-        "| ratio | nodes/ray | boxes/ray | tris/ray | iters/ray | SIMD eff. | loop (closest / any) "
-        "| any-hit nodes/ray | any-hit tris/ray |"
+        "| ratio | Mitsuba coherent (closest / any) | nodes/ray | boxes/ray | tris/ray "
+        "| iters/ray | SIMD eff. | loop (closest / any) | any-hit nodes/ray | any-hit tris/ray |"
     )
-    lines = [head, "|---|---|" + "---:|" * 11 + "---|---:|---:|"]
+    lines = [head, "|---|---|" + "---:|" * 6 + "---|" + "---:|" * 5 + "---|---:|---:|"]
     for r in rows:
         lines.append(
             f"| {r['scene']} | {r['set']} {r['rays'] / 1e6:.2f}M | {r['mrays_ours_c']:.2f} "
             f"| {r['mrays_mi_c']:.2f} | {r['ratio_c']:.2f} | {r['mrays_ours_a']:.2f} "
-            f"| {r['mrays_mi_a']:.2f} | {r['ratio_a']:.2f} | {r.get('nodes', 0):.1f} "
+            f"| {r['mrays_mi_a']:.2f} | {r['ratio_a']:.2f} | {_flags(r)} | {r.get('nodes', 0):.1f} "
             f"| {r.get('boxes', 0):.1f} "
             f"| {r.get('tris', 0):.1f} | {r.get('iters', 0):.1f} | {r.get('simd_eff', 0):.2f} "
             f"| {r.get('loop', 'plain')} "
@@ -407,7 +446,7 @@ def run(args: argparse.Namespace) -> int:
     if width not in (0, 2, 4, 8, 16):
         raise ValueError(f"--width must be 0 (binary), 2, 4, 8 or 16, got {width}")
     rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width,
-                        fresh=args.fresh, split=args.split)  # fmt: skip
+                        fresh=args.fresh, split=args.split, coherent=args.coherent)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
     if args.json:
@@ -416,7 +455,7 @@ def run(args: argparse.Namespace) -> int:
         print(table(rows))
         fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
         print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
-              f"split: {args.split}{fresh}; "
+              f"split: {args.split}, Mitsuba coherent: {args.coherent}{fresh}; "
               f"{machine.describe()}")  # fmt: skip
         if width:
             print()

@@ -387,6 +387,11 @@ def test_bench_trace_cli_rows(capsys):
         assert r["gathers_c"] == pytest.approx(7 * r["nodes"] + 5 * r["tris"])
         assert r["bound_c"] == pytest.approx(1e3 / (r["gathers_c"] * r["gather_ns"]))
         assert r["bound_ratio_a"] == pytest.approx(r["bound_a"] / r["mrays_mi_a"])
+        for q in "ca":  # Mitsuba's anchor: the faster of its two coherent flags
+            both = [r[f"mrays_mi_{q}_coh{f}"] for f in (0, 1)]
+            assert r[f"mrays_mi_{q}"] == max(both)
+            assert r[f"mi_{q}_coherent"] == (both[1] > both[0])
+            assert r[f"ratio_{q}"] == pytest.approx(r[f"mrays_ours_{q}"] / max(both))
     from trbvh.eval.cmd_bench_trace import bound_table, table
 
     assert "| plain / plain |" in table(rows)
@@ -394,6 +399,9 @@ def test_bench_trace_cli_rows(capsys):
     args = ["bench-trace", "cornell-box", "--rays", "500", "--repeat", "1", "--sets", "random"]
     assert cli.main(args) == 0
     assert machine.describe() in capsys.readouterr().out  # the Markdown footer names the CPU
+    assert cli.main([*args, "--coherent", "off", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["mi_c_coherent"] is False and "mrays_mi_c_coh1" not in row
 
 
 def test_bench_trace_split_traces_the_pre_split_tree(capsys):
