@@ -62,7 +62,7 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
-    from .cmd_bench_trace import pick_run
+    from .cmd_bench_trace import COHERENT_FLAGS, pick_run
     from .rays import _mi_ray
 
     on = mi.Bool(True)
@@ -75,8 +75,8 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     }
     # Both of Mitsuba's coherent flags; its time is the faster one's (as in bench-trace's
     # anchor, ``cmd_bench_trace.mitsuba_anchor``).
-    theirs = {}
-    for f in (False, True):
+    theirs, flags = {}, COHERENT_FLAGS["best"]
+    for f in flags:
         theirs["c", f] = lambda f=f: scene.ray_intersect_preliminary(ray, mi.Bool(f), on).t
         theirs["a", f] = lambda f=f: scene.ray_test(ray, mi.Bool(f), on)
 
@@ -109,7 +109,7 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
                 times.setdefault((v, k), []).append(timed(fn))
     out |= {key: pick_run(t, len(rays) > 1, best=min) for key, t in times.items()}
     for k in ours:
-        out["mi", k] = min(out.pop(("mi", k, f)) for f in (False, True))
+        out["mi", k] = min(out.pop(("mi", k, f)) for f in flags)
     return out
 
 
