@@ -137,6 +137,7 @@ OPTS = {
     "occ_bottom": "spread",
     "occ_rest": "4",
     "occ_eager": "1",
+    "root_tops": "none",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -1080,16 +1081,23 @@ def _wide_types(wb, o) -> _Types:
     return T
 
 
-def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node, top=None):
+def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in_node, top=None,
+               empty: bool = False):  # fmt: skip
     """One wide node visit of lanes ``in_node``; ``st`` = [cur, sp, stack, tc, te, t, nn,
     nb], updated in place. A lane that reaches a leaf loads its triangle range and pops
     its next node in the same step. ``top``: the words of every lane's node, a
-    ``_Root`` (``_root_visit``, ``_level1_visit``), read instead of gathered."""
+    ``_Root`` (``_root_visit``, ``_level1_visit``), read instead of gathered; ``empty``:
+    the lanes' stacks are empty (the root visit), so there is no top entry to read."""
     from .wide import EMPTY
 
     cur, sp, stack, tc, te, t, nn, nb, *pend = st
     w = wd.w
-    tops = _early_tops(T, wd, stack, sp, in_node)
+    if empty and OPTS["pop"] == "early" and OPTS["root_tops"] == "none":
+        # Each stack read costs Dr.Jit's test for a packet-uniform index (two horizontal
+        # reductions and a branch) even where its mask is all false.
+        tops = [T.UInt32(NONE) + dr.zeros(T.UInt32, dr.width(cur))] * 2
+    else:
+        tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (top, True) if top is not None else (cur, inner)
     if wd.nq is not None and OPTS["qdecode"] == "ray":
@@ -1318,7 +1326,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     (README lever table). The switch's first form gathered the words at a literal
     address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
     replayed, it changed nothing, and it was off by default."""
-    _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root")
+    _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root", True)
 
 
 def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -> None:
@@ -1339,7 +1347,7 @@ def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool)
 
 
 def _top_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, on, top: Callable,
-               label: str) -> None:  # fmt: skip
+               label: str, empty: bool = False) -> None:  # fmt: skip
     """The node step of lanes ``on`` with their node's words ``top(cur)`` (a ``_Root``),
     in a symbolic ``if`` that packets skip when no lane is on (``_root_visit``,
     ``_level1_visit``); ``st`` as in ``_leaf_rounds``, updated in place."""
@@ -1347,7 +1355,7 @@ def _top_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, on
 
     def visit(cur, sp, stack, tc, te, t, nn, nb, ni):
         s = [cur, sp, stack, tc, te, t, nn, nb]
-        _node_step(T, wd, ray, s, counters, on, top=top(cur))
+        _node_step(T, wd, ray, s, counters, on, top=top(cur), empty=empty)
         return (*s, ni + 1 if counters else ni)
 
     def skip(cur, sp, stack, tc, te, t, nn, nb, ni):

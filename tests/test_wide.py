@@ -578,6 +578,15 @@ def test_early_pops_agree(w, leaves, monkeypatch):
 
 
 @pytest.mark.parametrize("w", [4, 8])
+def test_root_visit_without_stack_reads_agrees(w, monkeypatch):
+    """The root visit takes its stack's top entries as absent (``root_tops=none``: every
+    lane at the root has an empty stack) instead of reading them, and visits the same
+    nodes in the same order (``_visits``)."""
+    read = _visits(monkeypatch, w, 60 + w, root_tops="read")
+    _agree(read, _visits(monkeypatch, w, 60 + w, root_tops="none"))
+
+
+@pytest.mark.parametrize("w", [4, 8])
 def test_branched_pushes_agree(w, monkeypatch):
     """The stack pushes in a symbolic ``if`` that packets skip when no lane pushes
     (``push=branch``) visit the same nodes in the same order as the masked writes of
