@@ -138,6 +138,7 @@ OPTS = {
     "occ_rest": "4",
     "occ_eager": "1",
     "root_tops": "none",
+    "top_box": "float",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -1100,7 +1101,14 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
         tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (top, True) if top is not None else (cur, inner)
-    if wd.nq is not None and OPTS["qdecode"] == "ray":
+    if top is not None and OPTS["top_box"] == "float":
+        # The top nodes' float planes are width-1 words like their 8-bit ones, so the
+        # exact boxes cost no gather. An 8-bit box is at least a quantum thick: a ray
+        # leaving a wall or floor that sits near the root starts inside that wall's box
+        # and tests its triangles, where the flat float box misses it (Cornell box,
+        # diffuse rays: 3.85 -> 2.71 triangle tests a ray).
+        hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)
+    elif wd.nq is not None and OPTS["qdecode"] == "ray":
         hits, tns = _wide_boxes_qr(T, wd.nq, ray, node, t, w, fetch)
     elif wd.nq is not None:
         hits, tns = _wide_boxes_q(T, wd.nq, ray, node, t, w, fetch)

@@ -352,7 +352,9 @@ def test_root_visit_with_broadcast_loads_matches(n_rays, width, quantised, floor
     rays, active = _persistent_case(rng, n_rays)
     out = {}
     for root, level1 in (("gather", "gather"), ("broadcast", "gather"), ("broadcast", "select")):
-        _opts(monkeypatch, root=root, level1=level1, persistent="0")
+        # The 8-bit boxes in the top visits too: the same boxes as a gathered visit's
+        # (their float planes: test_top_visits_on_float_boxes_agree).
+        _opts(monkeypatch, root=root, level1=level1, persistent="0", top_box="q")
         o = Array3f(*(Float(rays[:, k]) for k in range(3)))
         d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
         args = (wb, o, d, Float(rays[:, 6]), Float(rays[:, 7]))
@@ -584,6 +586,63 @@ def test_root_visit_without_stack_reads_agrees(w, monkeypatch):
     nodes in the same order (``_visits``)."""
     read = _visits(monkeypatch, w, 60 + w, root_tops="read")
     _agree(read, _visits(monkeypatch, w, 60 + w, root_tops="none"))
+
+
+@pytest.mark.parametrize("w", [4, 8])
+def test_top_visits_on_float_boxes_agree(w, monkeypatch):
+    """The root and depth-1 visits on the top nodes' float planes (``top_box=float``)
+    find the hits that their 8-bit boxes find (``_visits``: closest and any hit, plain
+    loop and persistent lanes); only the counters may differ (tighter boxes)."""
+    q = _visits(monkeypatch, w, 80 + w, top_box="q")
+    f = _visits(monkeypatch, w, 80 + w, top_box="float")
+    _agree(q[:3] + q[7:], f[:3] + f[7:])
+
+
+def _walled_soup(rng, n: int):
+    """A small soup inside five axis-aligned walls of two triangles each (a Cornell box):
+    the walls are flat children near the root, where 8-bit boxes are loosest."""
+    pos, idx = soup(rng, n, spread=0.05)
+    quads = []
+    for axis in range(3):
+        for side in (-1.0, 1.0) if axis != 2 else (-1.0,):
+            u, v = [a for a in range(3) if a != axis]
+            corners = np.zeros((4, 3))
+            corners[:, axis] = side * 1.5
+            corners[:, u] = [-1.5, 1.5, 1.5, -1.5]
+            corners[:, v] = [-1.5, -1.5, 1.5, 1.5]
+            quads.append(corners)
+    walls = np.concatenate(quads).astype(np.float32)
+    base = len(pos) + 4 * np.arange(len(quads), dtype=np.uint32)[:, None]
+    tris = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]])
+    return np.concatenate([pos, walls]), np.concatenate([idx, tris]).astype(np.uint32)
+
+
+def test_top_float_boxes_cut_triangle_tests_next_to_walls(monkeypatch):
+    """Rays leaving the walls of a walled scene test fewer triangles on the float top
+    boxes than on the 8-bit ones (the Cornell box's diffuse rays: 3.85 -> 2.71 a ray),
+    and every hit agrees with the 8-bit visit's and with brute force."""
+    rng = np.random.default_rng(5)
+    pos, idx = _walled_soup(rng, 60)
+    wb = wide.collapse(build(pos, idx), 4, quantised=True)
+    # Diffuse-like rays leaving the walls: each origin a hair inside a wall, the ray
+    # pointing into the box. A flat wall box misses them; its 8-bit box, a quantum
+    # thick, holds their origins, so each would test its own wall's triangles.
+    rays = random_rays(rng, 4000)
+    axis, side = rng.integers(0, 3, len(rays)), rng.choice([-1.0, 1.0], len(rays))
+    side[axis == 2] = -1.0
+    rows = np.arange(len(rays))
+    rays[:, 0:3] = rng.uniform(-1.4, 1.4, (len(rays), 3))
+    rays[rows, axis] = side * 1.499
+    rays[rows, 3 + axis] = -side * np.abs(rays[rows, 3 + axis])
+    out = {}
+    for mode in ("q", "float"):
+        _opts(monkeypatch, persistent="0", packets="0", top_box=mode)
+        hit = trace(wb, rays, counters=True)
+        out[mode] = (hit.t.numpy(), _prims(hit), occluded(wb, rays), hit.tris.numpy().sum())
+    _agree(out["q"][:3], out["float"][:3])
+    t, prim = brute_force(pos, idx, rays)
+    assert np.array_equal(out["float"][1], prim)
+    assert out["float"][3] < 0.9 * out["q"][3]
 
 
 @pytest.mark.parametrize("w", [4, 8])
