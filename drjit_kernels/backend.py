@@ -49,7 +49,7 @@ def module_named(name: str) -> ModuleType:
     return m
 
 
-def frozen(fn: Callable) -> Any:
+def frozen(fn: Callable) -> Frozen:
     """``dr.freeze(fn)`` behind an entry point that references no global name.
 
     A frozen function captures and traverses every global its own code names, at every
@@ -60,10 +60,46 @@ def frozen(fn: Callable) -> Any:
     change is an input. Replayed recordings are warned about past 1,000 (one per input
     configuration is expected)."""
 
-    def entry(*args: Any, _fn: Callable = fn) -> Any:
+    def entry(key: str, *args: Any, _fn: Callable = fn) -> Any:
         return _fn(*args)
 
-    return dr.freeze(entry, warn_after=1000)
+    return Frozen(dr.freeze(entry, warn_after=1000))
+
+
+class Frozen:
+    """A frozen function called with ``key_text`` of its arguments first (see there);
+    ``n_recordings`` as ``dr.freeze``'s."""
+
+    def __init__(self, recorded: Any) -> None:
+        self._recorded = recorded
+
+    def __call__(self, *args: Any) -> Any:
+        return self._recorded(key_text(args), *args)
+
+    @property
+    def n_recordings(self) -> int:
+        return self._recorded.n_recordings
+
+
+def key_text(x: Any) -> str:
+    """The plain Python values in ``x`` (tuples, lists, dicts of numbers, strings, None)
+    as one string, arrays by their type only, which a frozen call takes as its first
+    argument.
+
+    Why: Dr.Jit 1.5's ``dr.freeze`` tells apart two calls whose Python values differ
+    only where each repeats a value seen earlier in the arguments, e.g. keys ``(0, 1,
+    1)`` and ``(0, 1, 0)``, or traversal switches ``(("sort_rays", "0"), ("quantised",
+    "1"))`` against ``"0"``: it replayed the first call's recording for the second
+    (``tests/test_build.py::test_frozen_calls_tell_repeated_values_apart``). A string
+    first in the arguments is never such a repeat, so it keys every recording on all
+    the values."""
+    if isinstance(x, (tuple, list)):
+        return "(" + ",".join(key_text(v) for v in x) + ")"
+    if isinstance(x, dict):
+        return "{" + ",".join(f"{k!r}:{key_text(v)}" for k, v in x.items()) + "}"
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return repr(x)
+    return type(x).__name__  # arrays and other objects: Dr.Jit keys their layout
 
 
 def scratch(t: type, n: int) -> Any:

@@ -140,6 +140,26 @@ def test_frozen_kernels_replay_at_new_widths() -> None:
     assert max(grown) <= 4, grown
 
 
+def test_frozen_calls_tell_repeated_values_apart() -> None:
+    """Calls whose Python values differ only where each repeats an earlier value (keys
+    ``(0, 1, 1)`` and ``(0, 1, 0)``) record separately through ``backend.frozen``. Plain
+    ``dr.freeze`` in Dr.Jit 1.5 replays the first one's recording for the second (checked
+    here too, so the test notices when Dr.Jit fixes it and the workaround can go)."""
+    from drjit.llvm import Float
+    from trbvh.drjit_kernels.backend import frozen
+
+    def add(key, x):
+        return x + (1.0 if key[2] == key[1] else 2.0)
+
+    x = Float(1.0, 2.0)
+    ours, plain = frozen(add), dr.freeze(add)
+    for f in (ours, plain):
+        assert f((0, 1, 1), x).numpy().tolist() == [2.0, 3.0]
+    assert ours((0, 1, 0), x).numpy().tolist() == [3.0, 4.0]
+    assert ours(("0", "1", "0"), x).numpy().tolist() == [3.0, 4.0]  # switch-like strings
+    assert plain((0, 1, 0), x).numpy().tolist() == [2.0, 3.0]  # Dr.Jit 1.5's replay
+
+
 def test_deterministic_across_runs_and_threads() -> None:
     pos, idx = random_soup(4000, seed=5)
     old = dr.thread_count()

@@ -645,6 +645,25 @@ def test_top_float_boxes_cut_triangle_tests_next_to_walls(monkeypatch):
     assert out["float"][3] < 0.9 * out["q"][3]
 
 
+def test_replayed_queries_follow_switches_set_in_process(monkeypatch):
+    """A switch set between two evaluated queries takes effect in the replayed one too
+    (``quantised`` "1" then "0"): each gives the counters of the same query traced
+    without recordings. Its recordings are keyed on ``OPTS`` through
+    ``backend.key_text`` (Dr.Jit 1.5's own keys can miss a change of value there:
+    ``tests/test_build.py::test_frozen_calls_tell_repeated_values_apart``)."""
+    rng = np.random.default_rng(9)
+    wb = wide.collapse(build(*soup(rng, 900)), 4, quantised=True)
+    rays = random_rays(rng, 3000)
+    out = {}
+    for freeze in ("1", "0"):
+        for q in ("1", "0"):
+            _opts(monkeypatch, freeze=freeze, quantised=q)  # counters: the plain loop
+            out[freeze, q] = trace(wb, rays, counters=True).boxes.numpy()
+    assert not np.array_equal(out["0", "1"], out["0", "0"])  # the switch changes the boxes
+    for q in ("1", "0"):
+        assert np.array_equal(out["1", q], out["0", q])
+
+
 @pytest.mark.parametrize("w", [4, 8])
 def test_branched_pushes_agree(w, monkeypatch):
     """The stack pushes in a symbolic ``if`` that packets skip when no lane pushes
