@@ -86,13 +86,13 @@ def key_text(x: Any) -> str:
     as one string, arrays by their type only, which a frozen call takes as its first
     argument.
 
-    Why: Dr.Jit 1.5's ``dr.freeze`` tells apart two calls whose Python values differ
-    only where each repeats a value seen earlier in the arguments, e.g. keys ``(0, 1,
-    1)`` and ``(0, 1, 0)``, or traversal switches ``(("sort_rays", "0"), ("quantised",
-    "1"))`` against ``"0"``: it replayed the first call's recording for the second
-    (``tests/test_build.py::test_frozen_calls_tell_repeated_values_apart``). A string
-    first in the arguments is never such a repeat, so it keys every recording on all
-    the values."""
+    Why: Dr.Jit 1.5's ``dr.freeze`` does not always tell apart two calls whose Python
+    values differ only where each repeats a value seen earlier in the arguments: keys
+    ``(0, 1, 1)`` then ``(0, 1, 0)`` replay the first call's recording for the second
+    (``tests/test_build.py::test_frozen_calls_tell_repeated_values_apart``), and a
+    traversal switch set in-process (``quantised`` "1" then "0", among ``OPTS``'s other
+    "0"s and "1"s) replayed the previous setting's loop. A string first in the
+    arguments is never such a repeat, so it keys every recording on all the values."""
     if isinstance(x, (tuple, list)):
         return "(" + ",".join(key_text(v) for v in x) + ")"
     if isinstance(x, dict):
