@@ -990,7 +990,8 @@ def _tri_test(T: _Types, ray: _Ray, f: list, tmax, active):
 
 def _words(T: _Types, arr, size: int, node, field: str, active) -> Callable:
     """``word(i)``: UInt64 ``i`` of ``node``'s ``size``-word record in ``arr``, a gather
-    per lane, or, where ``node`` is the root's ``_Root``, its width-1 ``field``."""
+    per lane, or, where ``node`` is a ``_Root`` (the root's, or a depth-1 node's picked
+    per lane), its ``field``."""
     if isinstance(node, _Root):
         return getattr(node, field).__getitem__
     return lambda i: dr.gather(T.UInt64, arr, size * node + i, active)
@@ -998,9 +999,10 @@ def _words(T: _Types, arr, size: int, node, field: str, active) -> Callable:
 
 @dataclass
 class _Root:
-    """The words of wide node 0 that a root visit reads (``wide.top_words``), each a
-    width-1 array of the loop's types: ``q`` the 8-bit record, ``box`` the float planes,
-    ``kids`` the ``W`` child references."""
+    """The words of a top node (wide node 0, or an inner child of it) that a root or
+    depth-1 visit reads (``wide.top_words``), each a width-1 array of the loop's types
+    (or, picked per lane, ``pick``'s selects): ``q`` the 8-bit record, ``box`` the float
+    planes, ``kids`` the ``W`` child references."""
 
     q: tuple
     box: tuple
@@ -1101,7 +1103,7 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
         tops = _early_tops(T, wd, stack, sp, in_node)
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (top, True) if top is not None else (cur, inner)
-    if top is not None and OPTS["top_box"] == "float":
+    if top is not None and (wd.nq is None or OPTS["top_box"] == "float"):
         # The top nodes' float planes are width-1 words like their 8-bit ones, so the
         # exact boxes cost no gather. An 8-bit box is at least a quantum thick: a ray
         # leaving a wall or floor that sits near the root starts inside that wall's box
@@ -1112,8 +1114,6 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
         hits, tns = _wide_boxes_qr(T, wd.nq, ray, node, t, w, fetch)
     elif wd.nq is not None:
         hits, tns = _wide_boxes_q(T, wd.nq, ray, node, t, w, fetch)
-    elif top is not None:
-        hits, tns = _wide_boxes_all(T, wd.box, ray, node, t, w, fetch)
     else:
         hits, tns = _wide_boxes(T, wd.box, ray, node, t, w, fetch)
     kids = _wide_kids(T, wd, node, fetch)
@@ -1334,7 +1334,8 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     (README lever table). The switch's first form gathered the words at a literal
     address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
     replayed, it changed nothing, and it was off by default."""
-    _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root", True)
+    _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root",
+               empty=True)  # fmt: skip
 
 
 def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -> None:
