@@ -101,6 +101,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="Mitsuba's coherent flag: best (default: both timed, the faster one is the "
         "anchor; Mitsuba's path tracer passes True for camera rays), off, on",
     )
+    p.add_argument(
+        "--clock",
+        choices=tuple(CLOCKS),
+        default="wall",
+        help="what a run is timed by: wall (default, what a user waits) or cpu (the "
+        "process's CPU time over its thread count: a virtual machine's stolen time, "
+        "when the host runs someone else on its cores, is left out)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON rows instead of Markdown")
     p.set_defaults(func=run)
 
@@ -162,15 +170,27 @@ def _sync():
     dr.sync_thread()
 
 
-def _time(fn) -> float:
+def _cpu_clock() -> float:
+    """Seconds of CPU time of this process per Dr.Jit thread: a query that keeps every
+    thread busy reads as its wall time, less whatever the host stole from the cores
+    (Linux's steal-time accounting keeps it out of a task's CPU time)."""
+    import drjit as dr
+
+    return time.process_time() / max(1, dr.thread_count())
+
+
+CLOCKS = {"wall": time.perf_counter, "cpu": _cpu_clock}
+
+
+def _time(fn, clock=time.perf_counter) -> float:
     import drjit as dr
 
     _sync()
-    t0 = time.perf_counter()
+    t0 = clock()
     out = fn()
     dr.eval(out)
     _sync()
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
@@ -205,12 +225,13 @@ def mitsuba_anchor(row: dict, query: str, flags: tuple) -> None:
     row[f"mrays_mi_{query}"], row[f"mi_{query}_coherent"] = timed[flag], flag
 
 
-def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best") -> dict:
+def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best",
+              clock: str = "wall") -> dict:  # fmt: skip
     """One ray set through both accels: Mrays/s and statistics (see the module docstring).
     ``draws``: arrays of the set's rays, one (the same rays every run) or more (the
     first for the warm-up and the statistics, then a new one every timed run);
     ``coherent``: Mitsuba's ``coherent`` flag, "off", "on" or "best" (both timed, the
-    faster kept: ``mitsuba_anchor``)."""
+    faster kept: ``mitsuba_anchor``); ``clock``: a key of ``CLOCKS``."""
     import drjit as dr
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
@@ -249,11 +270,11 @@ def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best") ->
         j = (i + 1) % len(draws)
         ray = draws[j]  # the queries read it
         for k, f in fns.items():
-            rates.setdefault(k, []).append(counts[j] / _time(f) / 1e6)
+            rates.setdefault(k, []).append(counts[j] / _time(f, CLOCKS[clock]) / 1e6)
     best = {k: pick_run(r, len(draws) > 1) for k, r in rates.items()}
     ray = draws[0]  # the statistics' rays
     n = counts[0]
-    row = {"rays": n} | {f"mrays_{k}": r for k, r in best.items()}
+    row = {"rays": n, "clock": clock} | {f"mrays_{k}": r for k, r in best.items()}
     mitsuba_anchor(row, "c", flags)
     mitsuba_anchor(row, "a", flags)
     row["ratio_c"] = row["mrays_ours_c"] / row["mrays_mi_c"]
@@ -286,10 +307,11 @@ def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best") ->
 
 
 def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int = 0, log=None,
-                 fresh: bool = False, split: str = "off", coherent: str = "best"):  # fmt: skip
+                 fresh: bool = False, split: str = "off", coherent: str = "best",
+                 clock: str = "wall"):  # fmt: skip
     """Rows of the table for ``scenes`` = [(name, mi.Scene)]; ``fresh``: a new draw of
-    the rays every timed run, ``coherent``: Mitsuba's flag (``bench_set``); ``split``: the
-    build's pre-splitting."""
+    the rays every timed run, ``coherent``: Mitsuba's flag, ``clock``: the timer
+    (``bench_set``); ``split``: the build's pre-splitting."""
     from trbvh.plugin.accel import TrbvhAccel
     from trbvh.plugin.triangles import scene_triangles
 
@@ -303,7 +325,7 @@ def bench_scenes(scenes, n_rays: int, repeat: int, sets: list[str], width: int =
         draws = ray_set_draws(scene, st.positions, st.indices, n_rays, 1 + repeat if fresh else 1)
         for s in sets:
             row = {"scene": name, "set": s, "triangles": st.num_triangles}
-            row |= bench_set(scene, accel, [d[s] for d in draws], repeat, coherent)
+            row |= bench_set(scene, accel, [d[s] for d in draws], repeat, coherent, clock)
             rows.append(row)
             if log:
                 log(row)
@@ -446,7 +468,8 @@ def run(args: argparse.Namespace) -> int:
     if width not in (0, 2, 4, 8, 16):
         raise ValueError(f"--width must be 0 (binary), 2, 4, 8 or 16, got {width}")
     rows = bench_scenes(load_scenes(args.scenes), args.rays, args.repeat, sets, width=width,
-                        fresh=args.fresh, split=args.split, coherent=args.coherent)  # fmt: skip
+                        fresh=args.fresh, split=args.split, coherent=args.coherent,
+                        clock=args.clock)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
     if args.json:
@@ -455,7 +478,8 @@ def run(args: argparse.Namespace) -> int:
         print(table(rows))
         fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
         print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
-              f"split: {args.split}, Mitsuba coherent: {args.coherent}{fresh}; "
+              f"split: {args.split}, Mitsuba coherent: {args.coherent}, clock: {args.clock}"
+              f"{fresh}; "
               f"{machine.describe()}")  # fmt: skip
         if width:
             print()

@@ -467,6 +467,29 @@ def test_ray_set_draws_differ_and_repeat():
     assert len(a["primary"]) == len(b["primary"]) and len(a["random"]) == len(b["random"])
 
 
+def test_bench_trace_cpu_clock_times_every_query(capsys, monkeypatch):
+    """``--clock cpu``: every timed run (ours and Mitsuba's) reads the CPU clock, and the
+    rates are rays per second of it: with a fake clock that moves 0.5 s a reading, each
+    query's rate is its ray count / 0.5 s, and the footer names the clock."""
+    from trbvh.eval import cmd_bench_trace as bt
+
+    readings = []
+    monkeypatch.setitem(bt.CLOCKS, "cpu", lambda: readings.append(0) or 0.5 * len(readings))
+    args = ["bench-trace", "cornell-box", "--rays", "300", "--repeat", "2", "--sets", "random"]
+    assert cli.main([*args, "--clock", "cpu", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    timed = [
+        k for k in row if k.startswith("mrays_ours_") or k.startswith("mrays_mi_") and "_coh" in k
+    ]
+    assert row["clock"] == "cpu" and len(timed) == 6  # ours and Mitsuba's two flags
+    assert len(readings) == 2 * 2 * len(timed)  # two runs of each, two readings a run
+    for k in [*timed, "mrays_mi_c", "mrays_mi_a"]:
+        assert row[k] == pytest.approx(row["rays"] / 0.5 / 1e6), k
+    assert cli.main([*args, "--clock", "cpu"]) == 0
+    assert "clock: cpu" in capsys.readouterr().out
+    assert bt._cpu_clock() >= 0
+
+
 @pytest.mark.parametrize("cmd", ["bench-trace", "bench-levers"])
 def test_fresh_draws_are_timed_one_per_run(cmd, capsys, monkeypatch):
     """``--fresh``: 1 + repeat draws of the sets (the warm-up's, then one per timed run,
