@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import drjit as dr
+import numpy as np
 
 from . import traverse as tv
 
@@ -22,10 +23,19 @@ from . import traverse as tv
 # (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
 MIN_NODES = 4096
 CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``queue_chunk``)
+# The trip model of closest-hit queries (``pays_off``): packets of consecutive rays that
+# ``trip_sample`` traces, and the fit of a persistent lane's cost to the plain loop's.
+SAMPLE_PACKETS = 256
+TRIP_SLOPE, SWAP_TRIPS = 0.9, 16.0
 
 
 def use_persistent(
-    bvh, d, any_hit: bool, counters: bool, coherence: Callable[[], float] | None = None
+    bvh,
+    d,
+    any_hit: bool,
+    counters: bool,
+    coherence: Callable[[], float] | None = None,
+    trips: Callable[[], tuple[float, float]] | None = None,
 ) -> bool:
     """Whether a query on ``bvh`` takes the persistent-lane path (``trace_persistent``).
 
@@ -41,7 +51,9 @@ def use_persistent(
     coherent) and the Cornell box ~0.7x (short rays: the swap costs as much as the
     traversal), hence the "auto" rule. ``coherence``: returns
     ``traverse.packet_coherence(d)``, read only if the rule needs it (``traverse.query_loop``
-    shares it)."""
+    shares it). ``trips``: returns ``trip_sample``'s (trips a ray, SIMD efficiency) of the
+    batch; where given, a closest-hit query on incoherent rays in a large tree takes
+    persistent lanes only where ``pays_off`` says so."""
     mode = tv.OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, tv.Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -54,7 +66,47 @@ def use_persistent(
     if dr.width(d[0]) < 4 * tv.PACKET:
         return False
     big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
-    return big and (coherence or (lambda: tv.packet_coherence(d)))() < tv.COHERENT
+    if not big or (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT:
+        return False
+    return any_hit or trips is None or pays_off(*trips())
+
+
+def pays_off(trips: float, efficiency: float) -> bool:
+    """Whether persistent lanes beat the plain loop on a closest-hit batch whose rays take
+    ``trips`` plain-loop trips on average at SIMD ``efficiency`` (``trip_sample``).
+
+    The plain loop's packet runs as long as its slowest ray, ``trips / efficiency`` trips;
+    a persistent lane pays about ``TRIP_SLOPE`` of a trip per trip of its ray plus a
+    swap, ``SWAP_TRIPS`` trips a ray. Fitted to six rows of in-process A/Bs (README,
+    ``persistent=0`` against the default, CPU clock): plain / persistent time 0.83 on
+    kitchen's random rays (10 trips at 0.47), 1.08 on its diffuse rays (18.7 at 0.51),
+    1.2-2.5 on conference's and museum-composite's (10-26 trips at 0.26-0.37); the
+    threshold sits between kitchen's two."""
+    return trips * (1.0 / max(efficiency, 1e-6) - TRIP_SLOPE) > SWAP_TRIPS
+
+
+def trip_sample(wb, o, d, tmin, tmax, active=True) -> tuple[float, float]:
+    """(mean loop trips a ray, SIMD efficiency) of the plain loop's closest-hit query on
+    ``SAMPLE_PACKETS`` packets of consecutive rays spread evenly over the batch (whole
+    packets, as the loop groups them: efficiency = mean trips / mean of each packet's
+    longest). A replayed query with counters: ~1 ms next to queries of 100-500 ms."""
+    T = tv._wide_types(wb, o)
+    packets = dr.width((o, d, tmin, tmax)) // tv.PACKET
+    if packets == 0:
+        return 0.0, 1.0
+    step = max(1, packets // SAMPLE_PACKETS)
+    i = dr.arange(T.UInt32, min(packets, SAMPLE_PACKETS) * tv.PACKET)
+    idx = (i // tv.PACKET) * (step * tv.PACKET) + i % tv.PACKET
+
+    def pick(x):  # a width-1 input (one tmin for all rays) is read as it is
+        return x if dr.width(x) == 1 else dr.gather(type(x), x, idx)
+
+    act = T.Bool(active)
+    hit = tv._wide_query("plain", wb, pick(o), pick(d), pick(T.Float(tmin)),
+                         pick(T.Float(tmax)), False, True, 1, pick(act))  # fmt: skip
+    its = np.asarray(hit.iters, dtype=np.float64).reshape(-1, tv.PACKET)
+    peak = float(its.max(axis=1).mean())
+    return float(its.mean()), float(its.mean() / peak) if peak else 1.0
 
 
 def _pack(T: tv._Types, a, b):

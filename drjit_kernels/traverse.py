@@ -573,7 +573,8 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
     nodes fetched, ``boxes`` = child boxes tested (2 per binary node, the non-empty slots
     of a wide one), ``tris`` = ray/triangle tests, ``iters`` = loop trips of the ray.
     """
-    loop, k = query_loop(bvh, d, False, counters)
+    trips = functools.cache(lambda: _late("persistent").trip_sample(bvh, o, d, tmin, tmax, active))
+    loop, k = query_loop(bvh, d, False, counters, trips=trips)
     if loop != "binary":
         return _wide_query(loop, bvh, o, d, tmin, tmax, False, counters, k, active)
     T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
@@ -625,14 +626,16 @@ def _late(name: str):
 
 
 def query_loop(
-    bvh, d, any_hit: bool, counters: bool, occluders: bool = True, coherence=None
+    bvh, d, any_hit: bool, counters: bool, occluders: bool = True, coherence=None, trips=None
 ) -> tuple[str, int]:
     """Which loop a query on ``bvh`` with directions ``d`` takes, and its rays per lane
     (leader stride for "occluders"): "binary" (a ``layout.Bvh``), "occluders" (any hit,
     ``occluders.use_occluders``, unless ``occluders`` is False), "packets"
     (``packets.use_packets``), "persistent" (``persistent.use_persistent``) or "plain".
     The one place the dispatch order lives; the rules share one read of ``packet_coherence``
-    (``coherence``: a caller's cached read of it, for a second dispatch of one call)."""
+    (``coherence``: a caller's cached read of it, for a second dispatch of one call);
+    ``trips``: the batch's ``persistent.trip_sample``, for closest-hit queries
+    (``persistent.use_persistent``)."""
     if isinstance(bvh, Bvh):
         return "binary", 1
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
@@ -641,7 +644,7 @@ def query_loop(
             return "occluders", stride
     if k := _late("packets").use_packets(bvh, d, any_hit, counters, coherence):
         return "packets", k
-    if _late("persistent").use_persistent(bvh, d, any_hit, counters, coherence):
+    if _late("persistent").use_persistent(bvh, d, any_hit, counters, coherence, trips):
         return "persistent", 1
     return "plain", 1
 

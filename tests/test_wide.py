@@ -452,6 +452,44 @@ def test_persistent_rule(monkeypatch):
     assert not persistent.use_persistent(binary, d_rand, False, False)
 
 
+def test_persistent_rule_weighs_sampled_trips(monkeypatch):
+    """Closest hit: where a batch's sampled trips are given, persistent lanes only where
+    they pay (``pays_off``): short rays at fair efficiency (kitchen's random rays: 10
+    trips at 0.47) stay on the plain loop, long or badly packed ones (conference's: 26.6
+    at 0.26) take the lanes; any hit and forced modes ignore the sample."""
+    rng = np.random.default_rng(3)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 50)), 4)
+    rand = random_rays(rng, 4096)
+    d = [Float(rand[:, 3 + k]) for k in range(3)]
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    short, long = (lambda: (10.1, 0.47)), (lambda: (26.6, 0.26))
+    assert not persistent.pays_off(10.1, 0.47) and persistent.pays_off(19.0, 0.49)
+    assert not persistent.use_persistent(wb, d, False, False, trips=short)
+    assert persistent.use_persistent(wb, d, False, False, trips=long)
+    assert persistent.use_persistent(wb, d, True, False, trips=short)  # any hit: no model
+    assert traverse.query_loop(wb, d, False, False, trips=short) == ("plain", 1)
+    monkeypatch.setitem(traverse.OPTS, "persistent", "1")
+    assert persistent.use_persistent(wb, d, False, False, trips=short)
+
+
+def test_trip_sample_matches_the_counted_loop():
+    """``trip_sample`` reads whole packets of consecutive rays spread over the batch: its
+    trips and efficiency are those of the plain loop's counters on the same packets."""
+    rng = np.random.default_rng(8)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 300)), 4, quantised=True)
+    n = 16 * 600  # 600 packets: every 2nd of them sampled
+    rays = random_rays(rng, n)
+    o, d = ([Float(rays[:, j + k]) for k in range(3)] for j in (0, 3))
+    got = persistent.trip_sample(wb, o, d, 0.0, Float(np.full(n, np.inf, np.float32)))
+    h = traverse.intersect(wb, o, d, Float(0.0), Float(np.inf), counters=True)
+    its = np.asarray(h.iters, np.float64).reshape(-1, 16)[:: 600 // persistent.SAMPLE_PACKETS]
+    its = its[: persistent.SAMPLE_PACKETS]
+    assert got[0] == pytest.approx(its.mean())
+    assert got[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
+    few = [Float(rays[:15, k]) for k in range(6)]  # less than a packet: nothing to sample
+    assert 0 < got[1] <= 1 and persistent.trip_sample(wb, few[:3], few[3:], 0.0, 1.0) == (0, 1)
+
+
 @pytest.mark.parametrize("persistent", ["0", "1"])
 def test_stack_size_is_part_of_the_kernel(persistent, monkeypatch):
     # Regression: Dr.Jit 1.5 hashes kernels without the size of dr.alloc_local arrays, so
