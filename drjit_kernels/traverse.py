@@ -40,7 +40,8 @@ inner node loop until every lane of the packet holds a leaf, then an inner trian
 which beat the single combined loop above. Any-hit queries visit leaf children first
 (``_descend``). A node visit reads the stack's top two entries before its box tests, so
 its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
-queries on incoherent rays take persistent lanes (``persistent``): a shared ray queue
+queries on incoherent rays take persistent lanes (``persistent``; closest hit only where
+its sampled trip model says they pay, ``persistent.pays_off``): a shared ray queue
 keeps every lane of a packet busy, each trip one triangle and one node step (the
 combined loop: with the queue refilling lanes, a while-while round's waits cost more
 than they save); on coherent rays in large trees they take two rays per lane
