@@ -97,13 +97,8 @@ def trip_sample(wb, o, d, tmin, tmax, active=True) -> tuple[float, float]:
     step = max(1, packets // SAMPLE_PACKETS)
     i = dr.arange(T.UInt32, min(packets, SAMPLE_PACKETS) * tv.PACKET)
     idx = (i // tv.PACKET) * (step * tv.PACKET) + i % tv.PACKET
-
-    def pick(x):  # a width-1 input (one tmin for all rays) is read as it is
-        return x if dr.width(x) == 1 else dr.gather(type(x), x, idx)
-
-    act = T.Bool(active)
-    hit = tv._wide_query("plain", wb, pick(o), pick(d), pick(T.Float(tmin)),
-                         pick(T.Float(tmax)), False, True, 1, pick(act))  # fmt: skip
+    so, sd, t0, t1, act = tv._gather_rays(idx, o, d, tmin, tmax, active)
+    hit = tv._wide_query("plain", wb, so, sd, t0, t1, False, True, 1, act)
     its = np.asarray(hit.iters, dtype=np.float64).reshape(-1, tv.PACKET)
     peak = float(its.max(axis=1).mean())
     return float(its.mean()), float(its.mean() / peak) if peak else 1.0

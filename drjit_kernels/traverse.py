@@ -574,8 +574,7 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
     nodes fetched, ``boxes`` = child boxes tested (2 per binary node, the non-empty slots
     of a wide one), ``tris`` = ray/triangle tests, ``iters`` = loop trips of the ray.
     """
-    trips = functools.cache(lambda: _late("persistent").trip_sample(bvh, o, d, tmin, tmax, active))
-    loop, k = query_loop(bvh, d, False, counters, trips=trips)
+    loop, k = closest_loop(bvh, o, d, tmin, tmax, counters, active)
     if loop != "binary":
         return _wide_query(loop, bvh, o, d, tmin, tmax, False, counters, k, active)
     T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
@@ -648,6 +647,14 @@ def query_loop(
     if _late("persistent").use_persistent(bvh, d, any_hit, counters, coherence, trips):
         return "persistent", 1
     return "plain", 1
+
+
+def closest_loop(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> tuple[str, int]:
+    """``query_loop`` of a closest-hit query on these rays: the one place that hands the
+    persistent-lane rule the batch's sampled trips (``persistent.trip_sample``, traced
+    only where the rule gets that far)."""
+    trips = functools.cache(lambda: _late("persistent").trip_sample(bvh, o, d, tmin, tmax, active))
+    return query_loop(bvh, d, False, counters, trips=trips)
 
 
 def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):

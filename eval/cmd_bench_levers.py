@@ -7,8 +7,10 @@ queries and every variant run ``--repeat`` times in turn, the best of each kept 
 ``--fresh`` the median, as in ``bench-trace``), so all
 variants see the same machine state; ratios are to Mitsuba's time in the same run (the
 faster of its two ``coherent`` flags, as in ``bench-trace``).
-``--clock cpu`` times process CPU time instead of wall time: steadier when other jobs share
-the machine (it sums all threads, Embree's included). ``--clock kernels`` sums the
+``--clock cpu`` times the process's CPU time over its thread count (``cmd_bench_trace.CLOCKS``,
+the same clock as ``bench-trace --clock cpu``): steadier when other jobs share the machine
+(it counts every thread, Embree's included; until 5349b70 it was the sum, twice these ms
+on two threads). ``--clock kernels`` sums the
 execution times of the kernels a query launched (``dr.kernel_history``; Mitsuba's kernel
 includes its Embree calls): the traversal alone, without the Python, launch and read-back
 gaps between kernels that wall time adds. Every variant's hits are checked
@@ -22,7 +24,6 @@ reported.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
@@ -121,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from trbvh.plugin.triangles import scene_triangles
 
     from . import machine
-    from .cmd_bench_trace import load_scenes
+    from .cmd_bench_trace import CLOCKS, load_scenes
     from .rays import ray_set_draws
 
     base = dict(traverse.OPTS)
@@ -133,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
     draws = ray_set_draws(scene, st.positions, st.indices, args.rays,
                           1 + args.repeat if args.fresh else 1)  # fmt: skip
-    clock = {"cpu": time.process_time, "wall": time.perf_counter}.get(args.clock)
+    clock = CLOCKS.get(args.clock)  # None: the kernels' own times
     history = dr.flag(dr.JitFlag.KernelHistory)
     if args.clock == "kernels":
         dr.set_flag(dr.JitFlag.KernelHistory, True)

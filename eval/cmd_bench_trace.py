@@ -53,14 +53,14 @@ def _loops(bvh, ray) -> str:
     (``traverse.query_loop``): "closest / any"; an any-hit query that the shared-occluder
     path's cost model turns down shows the loop it traces with instead."""
     import mitsuba as mi
-    from trbvh.drjit_kernels import occluders, persistent, traverse
+    from trbvh.drjit_kernels import occluders, traverse
 
     out = []
     for any_hit in (False, True):
-        trips = (
-            None if any_hit else (lambda: persistent.trip_sample(bvh, ray.o, ray.d, 0.0, ray.maxt))
-        )
-        loop, k = traverse.query_loop(bvh, ray.d, any_hit, False, trips=trips)
+        if any_hit:
+            loop, k = traverse.query_loop(bvh, ray.d, True, False)
+        else:
+            loop, k = traverse.closest_loop(bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt)
         if loop == "occluders" and traverse.OPTS["occluders"] == "auto":
             args = (bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, k)
             if not occluders.takes_passes(*args):

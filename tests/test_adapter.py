@@ -490,6 +490,20 @@ def test_bench_trace_cpu_clock_times_every_query(capsys, monkeypatch):
     assert bt._cpu_clock() >= 0
 
 
+def test_bench_levers_cpu_clock_is_bench_traces(capsys, monkeypatch):
+    """``bench-levers --clock cpu`` reads ``cmd_bench_trace.CLOCKS["cpu"]`` (one CPU clock
+    for both benchmarks): with a fake clock that moves 0.5 s a reading, every timed query
+    takes 500 ms."""
+    from trbvh.eval import cmd_bench_trace as bt
+
+    readings = []
+    monkeypatch.setitem(bt.CLOCKS, "cpu", lambda: readings.append(0) or 0.5 * len(readings))
+    args = ["bench-levers", "cornell-box", "--rays", "300", "--repeat", "1", "--sets", "random"]
+    assert cli.main([*args, "--clock", "cpu"]) == 0
+    (row,) = [x for x in capsys.readouterr().out.splitlines() if x.startswith("| cornell-box")]
+    assert row.count("| 500.0 |") == 2 and len(readings) == 2 * (2 + 4)  # ours 2, Mitsuba's 4
+
+
 @pytest.mark.parametrize("cmd", ["bench-trace", "bench-levers"])
 def test_fresh_draws_are_timed_one_per_run(cmd, capsys, monkeypatch):
     """``--fresh``: 1 + repeat draws of the sets (the warm-up's, then one per timed run,

@@ -468,6 +468,17 @@ def test_persistent_rule_weighs_sampled_trips(monkeypatch):
     assert persistent.use_persistent(wb, d, False, False, trips=long)
     assert persistent.use_persistent(wb, d, True, False, trips=short)  # any hit: no model
     assert traverse.query_loop(wb, d, False, False, trips=short) == ("plain", 1)
+    # closest_loop (the query's and bench-trace's dispatch) samples only where the rule
+    # gets that far: not for parallel rays, which the coherence rule decides first.
+    calls = []
+    monkeypatch.setattr(persistent, "trip_sample", lambda *a: calls.append(1) or short())
+    o = [Float(rand[:, k]) for k in range(3)]
+    args = (Float(0.0), Float(np.inf))
+    assert traverse.closest_loop(wb, o, d, *args) == ("plain", 1) and len(calls) == 1
+    monkeypatch.setattr(persistent, "trip_sample", lambda *a: calls.append(1) or long())
+    assert traverse.closest_loop(wb, o, d, *args) == ("persistent", 1) and len(calls) == 2
+    d_par = [Float(np.full(4096, x, np.float32)) for x in (0.0, 0.6, 0.8)]
+    assert traverse.closest_loop(wb, o, d_par, *args)[0] != "persistent" and len(calls) == 2
     monkeypatch.setitem(traverse.OPTS, "persistent", "1")
     assert persistent.use_persistent(wb, d, False, False, trips=short)
 
