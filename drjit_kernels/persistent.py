@@ -23,7 +23,7 @@ from . import traverse as tv
 # (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
 MIN_NODES = 4096
 CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``queue_chunk``)
-# The trip model of closest-hit queries (``pays_off``): packets of consecutive rays that
+# The trip model (``pays_off``): packets of consecutive rays that
 # ``trip_sample`` traces, and the fit of a persistent lane's cost to the plain loop's.
 SAMPLE_PACKETS = 256
 TRIP_SLOPE, SWAP_TRIPS = 0.9, 16.0
@@ -52,8 +52,9 @@ def use_persistent(
     traversal), hence the "auto" rule. ``coherence``: returns
     ``traverse.packet_coherence(d)``, read only if the rule needs it (``traverse.query_loop``
     shares it). ``trips``: returns ``trip_sample``'s (trips a ray, SIMD efficiency) of the
-    batch; where given, a closest-hit query on incoherent rays in a large tree takes
-    persistent lanes only where ``pays_off`` says so."""
+    batch; where given, a query on incoherent rays in a large tree takes persistent lanes
+    only where ``pays_off`` says so (closest hit since 198e8da, any hit since: one fit
+    serves both, README lever table)."""
     mode = tv.OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, tv.Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -68,7 +69,7 @@ def use_persistent(
     big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
     if not big or (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT:
         return False
-    return any_hit or trips is None or pays_off(*trips())
+    return trips is None or pays_off(*trips())
 
 
 def pays_off(trips: float, efficiency: float) -> bool:
@@ -81,15 +82,21 @@ def pays_off(trips: float, efficiency: float) -> bool:
     ``persistent=0`` against the default, CPU clock): plain / persistent time 0.83 on
     kitchen's random rays (10 trips at 0.47), 1.08 on its diffuse rays (18.7 at 0.51),
     1.2-2.5 on conference's and museum-composite's (10-26 trips at 0.26-0.37); the
-    threshold sits between kitchen's two."""
+    threshold sits between kitchen's two. Any hit, on the rays its shared occluders leave
+    (scores of the traced subsets, one-off probe), fits the same threshold: kitchen's
+    diffuse (12-13) and random (5-7) rays ran faster on the plain loop (CPU ms 50.9 ->
+    44.8, 33.4 -> 28.6), museum-composite's (19-38) and conference's diffuse (21-22) on
+    persistent lanes (99.8 -> 72.5, 59.2 -> 54.7, 55.7 -> 49.4)."""
     return trips * (1.0 / max(efficiency, 1e-6) - TRIP_SLOPE) > SWAP_TRIPS
 
 
-def trip_sample(wb, o, d, tmin, tmax, active=True) -> tuple[float, float]:
-    """(mean loop trips a ray, SIMD efficiency) of the plain loop's closest-hit query on
+def trip_sample(wb, o, d, tmin, tmax, active=True, any_hit: bool = False) -> tuple[float, float]:
+    """(mean loop trips a ray, SIMD efficiency) of the plain loop's query (closest or
+    ``any_hit``) on
     ``SAMPLE_PACKETS`` packets of consecutive rays spread evenly over the batch (whole
     packets, as the loop groups them: efficiency = mean trips / mean of each packet's
-    longest). A replayed query with counters: ~1 ms next to queries of 100-500 ms."""
+    longest). A replayed query with counters: 1-2.5 ms next to closest-hit queries of
+    100-500 ms, 0.4-2.4 ms per traced subset of an any-hit query (one-off timing)."""
     T = tv._wide_types(wb, o)
     packets = dr.width((o, d, tmin, tmax)) // tv.PACKET
     if packets == 0:
@@ -98,8 +105,8 @@ def trip_sample(wb, o, d, tmin, tmax, active=True) -> tuple[float, float]:
     i = dr.arange(T.UInt32, min(packets, SAMPLE_PACKETS) * tv.PACKET)
     idx = (i // tv.PACKET) * (step * tv.PACKET) + i % tv.PACKET
     so, sd, t0, t1, act = tv._gather_rays(idx, o, d, tmin, tmax, active)
-    hit = tv._wide_query("plain", wb, so, sd, t0, t1, False, True, 1, act)
-    its = np.asarray(hit.iters, dtype=np.float64).reshape(-1, tv.PACKET)
+    ans = tv._wide_query("plain", wb, so, sd, t0, t1, any_hit, True, 1, act)
+    its = np.asarray(ans[3] if any_hit else ans.iters, dtype=np.float64).reshape(-1, tv.PACKET)
     peak = float(its.max(axis=1).mean())
     return float(its.mean()), float(its.mean() / peak) if peak else 1.0
 

@@ -40,7 +40,7 @@ inner node loop until every lane of the packet holds a leaf, then an inner trian
 which beat the single combined loop above. Any-hit queries visit leaf children first
 (``_descend``). A node visit reads the stack's top two entries before its box tests, so
 its pops are selects and no stack load waits on the tests (``_tops``). Evaluated
-queries on incoherent rays take persistent lanes (``persistent``; closest hit only where
+queries on incoherent rays take persistent lanes (``persistent``; only where
 its sampled trip model says they pay, ``persistent.pays_off``): a shared ray queue
 keeps every lane of a packet busy, each trip one triangle and one node step (the
 combined loop: with the queue refilling lanes, a while-while round's waits cost more
@@ -574,7 +574,7 @@ def _intersect(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> Hi
     nodes fetched, ``boxes`` = child boxes tested (2 per binary node, the non-empty slots
     of a wide one), ``tris`` = ray/triangle tests, ``iters`` = loop trips of the ray.
     """
-    loop, k = closest_loop(bvh, o, d, tmin, tmax, counters, active)
+    loop, k = sampled_loop(bvh, o, d, tmin, tmax, False, counters, active)
     if loop != "binary":
         return _wide_query(loop, bvh, o, d, tmin, tmax, False, counters, k, active)
     T, (_, _, _, _, _, t, ref, u, v, nn, nt, ni) = _traverse(
@@ -634,8 +634,8 @@ def query_loop(
     (``packets.use_packets``), "persistent" (``persistent.use_persistent``) or "plain".
     The one place the dispatch order lives; the rules share one read of ``packet_coherence``
     (``coherence``: a caller's cached read of it, for a second dispatch of one call);
-    ``trips``: the batch's ``persistent.trip_sample``, for closest-hit queries
-    (``persistent.use_persistent``)."""
+    ``trips``: returns the batch's ``persistent.trip_sample`` (``_trips``), for the
+    persistent-lane rule (``persistent.use_persistent``)."""
     if isinstance(bvh, Bvh):
         return "binary", 1
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
@@ -649,12 +649,21 @@ def query_loop(
     return "plain", 1
 
 
-def closest_loop(bvh, o, d, tmin, tmax, counters: bool = False, active=True) -> tuple[str, int]:
-    """``query_loop`` of a closest-hit query on these rays: the one place that hands the
+def sampled_loop(bvh, o, d, tmin, tmax, any_hit: bool, counters: bool = False, active=True,
+                 occluders: bool = True, coherence=None) -> tuple[str, int]:  # fmt: skip
+    """``query_loop`` of a query on these rays: the one place that hands the
     persistent-lane rule the batch's sampled trips (``persistent.trip_sample``, traced
-    only where the rule gets that far)."""
-    trips = functools.cache(lambda: _late("persistent").trip_sample(bvh, o, d, tmin, tmax, active))
-    return query_loop(bvh, d, False, counters, trips=trips)
+    only where the rule gets that far); the query itself and bench-trace's loop column
+    both dispatch through it."""
+    trips = _trips(bvh, o, d, tmin, tmax, active, any_hit)
+    return query_loop(bvh, d, any_hit, counters, occluders, coherence, trips)
+
+
+def _trips(bvh, o, d, tmin, tmax, active, any_hit: bool) -> Callable[[], tuple[float, float]]:
+    """The batch's ``persistent.trip_sample``, traced at its first call only (where the
+    persistent-lane rule gets that far), for ``query_loop``."""
+    sample = _late("persistent").trip_sample
+    return functools.cache(lambda: sample(bvh, o, d, tmin, tmax, active, any_hit))
 
 
 def _occluded(bvh, o, d, tmin, tmax, counters: bool = False, active=True):
@@ -690,16 +699,18 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
     may decline (``occluders.occluded_refs``), and the query takes its usual loop.
     ``coherence``: returns the rays' ``packet_coherence`` (read here where not given)."""
     coherence = coherence or functools.cache(lambda: packet_coherence(d))
-    loop, k = query_loop(bvh, d, True, counters, occluders, coherence)
+    rays = (bvh, o, d, tmin, tmax, True, counters, active)
+    loop, k = sampled_loop(*rays, occluders, coherence)
     if loop == "occluders":
         trace = subset_trace(bvh, coherence)
         check = coherence if OPTS["occluders"] == "auto" else None
         ref = _late("occluders").occluded_refs(bvh, o, d, tmin, tmax, k, active, trace, check)
         if ref is not None:
             return (ref != NONE if hit_only else ref), None, None
-        loop, k = query_loop(bvh, d, True, counters, False, coherence)
+        loop, k = sampled_loop(*rays, False, coherence)
     if loop != "binary":
-        return _wide_query(loop, bvh, o, d, tmin, tmax, True, counters, k, active, hit_only)
+        ans = _wide_query(loop, bvh, o, d, tmin, tmax, True, counters, k, active, hit_only)
+        return ans[:3]
     _, (_, _, _, _, _, _, ref, _, _, nn, nt, _) = _traverse(
         bvh, o, d, tmin, tmax, True, counters, active
     )
@@ -709,7 +720,7 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active,
                 hit_only: bool = False):  # fmt: skip
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
-    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris) (any hit, ``_occluded_refs``;
+    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris, iters) (any hit, ``_occluded_refs``;
     with ``hit_only``, a Bool in place of ``ref``, which a replayed loop then computes in
     its own kernel rather than a second one over every ray: 0.2 ms of the Cornell box's
     13-ms camera query, and it writes a byte per ray instead of four).
@@ -735,7 +746,8 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
                   wb.root, wb.level1)  # fmt: skip
         out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active, queue)
         first = out["hit"] if fold else out.get("ref")
-        ans = (first, out.get("nodes"), out.get("tris")) if any_hit else Hit(**out)
+        counts = tuple(out.get(f) for f in ("nodes", "tris", "iters"))
+        ans = (first, *counts) if any_hit else Hit(**out)
     if loop == "packets":  # its stray rays, compacted by a count read back: outside
         ans = _late("packets").add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
     if hit_only and not fold:
@@ -789,7 +801,7 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, queue) -
     ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active, queue)
     if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
         ans = (ans[0] != NONE, *ans[1:])
-    names = ("hit" if fold else "ref", "nodes", "tris")
+    names = ("hit" if fold else "ref", "nodes", "tris", "iters")
     fields = dict(zip(names, ans, strict=True)) if any_hit else vars(ans)
     return {name: x for name, x in fields.items() if x is not None}
 
@@ -811,7 +823,7 @@ def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool,
         )
         counts = (nn, nb, nt, ni) if counters else None
     if any_hit:
-        return (ref, counts[0], counts[2]) if counts else (ref, None, None)
+        return (ref, counts[0], counts[2], counts[3]) if counts else (ref, None, None, None)
     return _hit(T, wb, t, ref, u, v, counts)
 
 

@@ -56,15 +56,12 @@ def _loops(bvh, ray) -> str:
     from trbvh.drjit_kernels import occluders, traverse
 
     out = []
+    rays = (bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt)
     for any_hit in (False, True):
-        if any_hit:
-            loop, k = traverse.query_loop(bvh, ray.d, True, False)
-        else:
-            loop, k = traverse.closest_loop(bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt)
+        loop, k = traverse.sampled_loop(*rays, any_hit)
         if loop == "occluders" and traverse.OPTS["occluders"] == "auto":
-            args = (bvh, ray.o, ray.d, mi.Float(0.0), ray.maxt, k)
-            if not occluders.takes_passes(*args):
-                loop, k = traverse.query_loop(bvh, ray.d, any_hit, False, occluders=False)
+            if not occluders.takes_passes(*rays, k):
+                loop, k = traverse.sampled_loop(*rays, any_hit, occluders=False)
         out.append({"packets": f"packets of {k}", "occluders": "shared occluders"}.get(loop, loop))
     return " / ".join(out)
 

@@ -372,6 +372,26 @@ def test_gather_bound_counts_the_node_layout_each_loop_reads(monkeypatch):
     assert visit_words(4, "persistent") == 14
 
 
+def test_bench_trace_loop_column_follows_the_trip_model(monkeypatch):
+    """bench-trace's loop column reports the loops the queries take: with the trip
+    sample each query takes of its own rays (``traverse.sampled_loop``), closest and any
+    hit alike."""
+    from trbvh.drjit_kernels import persistent, traverse, wide
+    from trbvh.eval.cmd_bench_trace import _loops
+
+    rng = np.random.default_rng(5)
+    pts = rng.random((600, 3)).astype(np.float32)
+    wb = wide.collapse(median_split_bvh(pts, np.arange(600).reshape(-1, 3)), 4)
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    monkeypatch.setitem(traverse.OPTS, "occluders", "0")
+    ray = random_rays(4096)
+    seen = []
+    for trips, want in (((10.1, 0.47), "plain / plain"), ((26.6, 0.26), "persistent / persistent")):
+        monkeypatch.setattr(persistent, "trip_sample", lambda *a, t=trips: seen.append(a[-1]) or t)
+        assert _loops(wb, ray) == want
+    assert seen == [False, True, False, True]
+
+
 def test_bench_trace_cli_rows(capsys):
     args = ["bench-trace", "cornell-box", "--rays", "2000", "--repeat", "1", "--json"]
     assert cli.main(args) == 0

@@ -296,6 +296,9 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
     wb, (o, d, t0, t1), want = _wall_case(monkeypatch, 14)
     monkeypatch.setattr(occluders, "MIN_NODES", 1)
     monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    # Trips at which persistent lanes pay (``persistent.pays_off``), so the loop that
+    # incoherent rays take is theirs, whatever this small wall's own sample says.
+    monkeypatch.setattr(persistent, "trip_sample", lambda *a: (26.6, 0.26))
     _opts(monkeypatch, occ_bottom=mode)
     loops, wide_query = [], traverse._wide_query
 

@@ -453,10 +453,10 @@ def test_persistent_rule(monkeypatch):
 
 
 def test_persistent_rule_weighs_sampled_trips(monkeypatch):
-    """Closest hit: where a batch's sampled trips are given, persistent lanes only where
-    they pay (``pays_off``): short rays at fair efficiency (kitchen's random rays: 10
-    trips at 0.47) stay on the plain loop, long or badly packed ones (conference's: 26.6
-    at 0.26) take the lanes; any hit and forced modes ignore the sample."""
+    """Where a batch's sampled trips are given, persistent lanes only where they pay
+    (``pays_off``): short rays at fair efficiency (kitchen's random rays: 10 trips at
+    0.47) stay on the plain loop, long or badly packed ones (conference's: 26.6 at 0.26)
+    take the lanes, for closest and any hit; forced modes ignore the sample."""
     rng = np.random.default_rng(3)
     wb = wide.collapse(median_split_bvh(*soup(rng, 50)), 4)
     rand = random_rays(rng, 4096)
@@ -466,21 +466,48 @@ def test_persistent_rule_weighs_sampled_trips(monkeypatch):
     assert not persistent.pays_off(10.1, 0.47) and persistent.pays_off(19.0, 0.49)
     assert not persistent.use_persistent(wb, d, False, False, trips=short)
     assert persistent.use_persistent(wb, d, False, False, trips=long)
-    assert persistent.use_persistent(wb, d, True, False, trips=short)  # any hit: no model
+    assert not persistent.use_persistent(wb, d, True, False, trips=short)
+    assert persistent.use_persistent(wb, d, True, False, trips=long)
     assert traverse.query_loop(wb, d, False, False, trips=short) == ("plain", 1)
-    # closest_loop (the query's and bench-trace's dispatch) samples only where the rule
+    # sampled_loop (the query's and bench-trace's dispatch) samples only where the rule
     # gets that far: not for parallel rays, which the coherence rule decides first.
     calls = []
     monkeypatch.setattr(persistent, "trip_sample", lambda *a: calls.append(1) or short())
     o = [Float(rand[:, k]) for k in range(3)]
     args = (Float(0.0), Float(np.inf))
-    assert traverse.closest_loop(wb, o, d, *args) == ("plain", 1) and len(calls) == 1
+    assert traverse.sampled_loop(wb, o, d, *args, False) == ("plain", 1) and len(calls) == 1
     monkeypatch.setattr(persistent, "trip_sample", lambda *a: calls.append(1) or long())
-    assert traverse.closest_loop(wb, o, d, *args) == ("persistent", 1) and len(calls) == 2
+    assert traverse.sampled_loop(wb, o, d, *args, False) == ("persistent", 1) and len(calls) == 2
     d_par = [Float(np.full(4096, x, np.float32)) for x in (0.0, 0.6, 0.8)]
-    assert traverse.closest_loop(wb, o, d_par, *args)[0] != "persistent" and len(calls) == 2
+    assert traverse.sampled_loop(wb, o, d_par, *args, False)[0] != "persistent" and len(calls) == 2
     monkeypatch.setitem(traverse.OPTS, "persistent", "1")
     assert persistent.use_persistent(wb, d, False, False, trips=short)
+    assert persistent.use_persistent(wb, d, True, False, trips=short)
+
+
+def test_any_hit_query_weighs_its_own_trips(monkeypatch):
+    """An any-hit query hands the rule a sample of its own rays' any-hit trips
+    (``trip_sample(..., any_hit=True)``), and answers the same on either loop."""
+    rng = np.random.default_rng(4)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 200)), 4)
+    rand = random_rays(rng, 4096)
+    o, d = ([Float(rand[:, j + k]) for k in range(3)] for j in (0, 3))
+    args = (Float(0.0), Float(np.full(4096, np.inf, np.float32)))
+    monkeypatch.setattr(persistent, "MIN_NODES", 1)
+    monkeypatch.setitem(traverse.OPTS, "occluders", "0")
+    want = traverse.occluded(wb, o, d, *args).numpy()
+    calls, loops, wide_query = [], [], traverse._wide_query
+
+    def counted(loop, *a, **k):
+        loops.append(loop)
+        return wide_query(loop, *a, **k)
+
+    monkeypatch.setattr(traverse, "_wide_query", counted)
+    for trips, loop in (((10.1, 0.47), "plain"), ((26.6, 0.26), "persistent")):
+        sample = lambda *a, t=trips: calls.append(a[-1]) or t  # noqa: E731
+        monkeypatch.setattr(persistent, "trip_sample", sample)
+        assert np.array_equal(traverse.occluded(wb, o, d, *args).numpy(), want)
+        assert calls[-1] is True and loops[-1] == loop
 
 
 def test_trip_sample_matches_the_counted_loop():
@@ -497,6 +524,14 @@ def test_trip_sample_matches_the_counted_loop():
     its = its[: persistent.SAMPLE_PACKETS]
     assert got[0] == pytest.approx(its.mean())
     assert got[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
+    # Any hit: the counters of the any-hit loop itself (traced, not replayed, here).
+    got_any = persistent.trip_sample(wb, o, d, 0.0, Float(np.inf), any_hit=True)
+    out = traverse._traverse_wide(wb, o, d, Float(0.0), Float(np.inf), True, True)[1]
+    its = np.asarray(out[12], np.float64).reshape(-1, 16)[:: 600 // persistent.SAMPLE_PACKETS]
+    its = its[: persistent.SAMPLE_PACKETS]
+    assert got_any[0] == pytest.approx(its.mean())
+    assert got_any[0] < got[0]  # any hit stops at its first hit
+    assert got_any[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
     few = [Float(rays[:15, k]) for k in range(6)]  # less than a packet: nothing to sample
     assert 0 < got[1] <= 1 and persistent.trip_sample(wb, few[:3], few[3:], 0.0, 1.0) == (0, 1)
 
