@@ -26,6 +26,9 @@ CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``queue_
 # The trip model (``pays_off``): packets of consecutive rays that
 # ``trip_sample`` traces, and the fit of a persistent lane's cost to the plain loop's.
 SAMPLE_PACKETS = 256
+# Any-hit queries are 5-10x shorter (25-70 ms against 100-500), and a sample's packets run
+# on one thread: a quarter of the packets keeps the sample near 1-2% of the query.
+ANY_SAMPLE_PACKETS = 64
 TRIP_SLOPE, SWAP_TRIPS = 0.9, 16.0
 
 
@@ -69,7 +72,11 @@ def use_persistent(
     big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
     if not big or (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT:
         return False
-    return trips is None or pays_off(*trips())
+    # A batch of fewer rays than a full sample would have its sample trace all of it
+    # once more, for a choice that moves little time: it keeps the lanes unweighed.
+    if trips is None or dr.width(d[0]) < sample_packets(any_hit) * tv.PACKET:
+        return True
+    return pays_off(*trips())
 
 
 def pays_off(trips: float, efficiency: float) -> bool:
@@ -90,10 +97,15 @@ def pays_off(trips: float, efficiency: float) -> bool:
     return trips * (1.0 / max(efficiency, 1e-6) - TRIP_SLOPE) > SWAP_TRIPS
 
 
+def sample_packets(any_hit: bool) -> int:
+    """Packets that ``trip_sample`` traces for a closest-hit or ``any_hit`` query."""
+    return ANY_SAMPLE_PACKETS if any_hit else SAMPLE_PACKETS
+
+
 def trip_sample(wb, o, d, tmin, tmax, active=True, any_hit: bool = False) -> tuple[float, float]:
     """(mean loop trips a ray, SIMD efficiency) of the plain loop's query (closest or
     ``any_hit``) on
-    ``SAMPLE_PACKETS`` packets of consecutive rays spread evenly over the batch (whole
+    ``sample_packets`` packets of consecutive rays spread evenly over the batch (whole
     packets, as the loop groups them: efficiency = mean trips / mean of each packet's
     longest). A replayed query with counters: 1-2.5 ms next to closest-hit queries of
     100-500 ms, 0.4-2.4 ms per traced subset of an any-hit query (one-off timing)."""
@@ -101,8 +113,9 @@ def trip_sample(wb, o, d, tmin, tmax, active=True, any_hit: bool = False) -> tup
     packets = dr.width((o, d, tmin, tmax)) // tv.PACKET
     if packets == 0:
         return 0.0, 1.0
-    step = max(1, packets // SAMPLE_PACKETS)
-    i = dr.arange(T.UInt32, min(packets, SAMPLE_PACKETS) * tv.PACKET)
+    m = sample_packets(any_hit)
+    step = max(1, packets // m)
+    i = dr.arange(T.UInt32, min(packets, m) * tv.PACKET)
     idx = (i // tv.PACKET) * (step * tv.PACKET) + i % tv.PACKET
     so, sd, t0, t1, act = tv._gather_rays(idx, o, d, tmin, tmax, active)
     ans = tv._wide_query("plain", wb, so, sd, t0, t1, any_hit, True, 1, act)

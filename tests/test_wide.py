@@ -480,6 +480,17 @@ def test_persistent_rule_weighs_sampled_trips(monkeypatch):
     assert traverse.sampled_loop(wb, o, d, *args, False) == ("persistent", 1) and len(calls) == 2
     d_par = [Float(np.full(4096, x, np.float32)) for x in (0.0, 0.6, 0.8)]
     assert traverse.sampled_loop(wb, o, d_par, *args, False)[0] != "persistent" and len(calls) == 2
+
+    # A batch smaller than its query's sample keeps the lanes, and is not sampled.
+    def unused():
+        raise AssertionError("sampled a batch smaller than its sample")
+
+    for any_hit in (False, True):
+        few = persistent.sample_packets(any_hit) * 16 - 16
+        d_few = [x[:few] for x in d]
+        assert persistent.use_persistent(wb, d_few, any_hit, False, trips=unused)
+        d_full = [x[: few + 16] for x in d]
+        assert not persistent.use_persistent(wb, d_full, any_hit, False, trips=short)
     monkeypatch.setitem(traverse.OPTS, "persistent", "1")
     assert persistent.use_persistent(wb, d, False, False, trips=short)
     assert persistent.use_persistent(wb, d, True, False, trips=short)
@@ -515,7 +526,7 @@ def test_trip_sample_matches_the_counted_loop():
     trips and efficiency are those of the plain loop's counters on the same packets."""
     rng = np.random.default_rng(8)
     wb = wide.collapse(median_split_bvh(*soup(rng, 300)), 4, quantised=True)
-    n = 16 * 600  # 600 packets: every 2nd of them sampled
+    n = 16 * 600  # 600 packets: every 2nd of them sampled (any hit: every 9th)
     rays = random_rays(rng, n)
     o, d = ([Float(rays[:, j + k]) for k in range(3)] for j in (0, 3))
     got = persistent.trip_sample(wb, o, d, 0.0, Float(np.full(n, np.inf, np.float32)))
@@ -527,8 +538,8 @@ def test_trip_sample_matches_the_counted_loop():
     # Any hit: the counters of the any-hit loop itself (traced, not replayed, here).
     got_any = persistent.trip_sample(wb, o, d, 0.0, Float(np.inf), any_hit=True)
     out = traverse._traverse_wide(wb, o, d, Float(0.0), Float(np.inf), True, True)[1]
-    its = np.asarray(out[12], np.float64).reshape(-1, 16)[:: 600 // persistent.SAMPLE_PACKETS]
-    its = its[: persistent.SAMPLE_PACKETS]
+    m = persistent.ANY_SAMPLE_PACKETS
+    its = np.asarray(out[12], np.float64).reshape(-1, 16)[:: 600 // m][:m]
     assert got_any[0] == pytest.approx(its.mean())
     assert got_any[0] < got[0]  # any hit stops at its first hit
     assert got_any[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
