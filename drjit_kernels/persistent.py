@@ -23,8 +23,8 @@ from . import traverse as tv
 # (Cornell box, 26 wide nodes: random rays 0.63 -> 0.46x Embree with persistent lanes).
 MIN_NODES = 4096
 CHUNKS_PER_LANE = 64  # a persistent lane's claims per batch, at least (``queue_chunk``)
-# The trip model (``pays_off``): packets of consecutive rays that
-# ``trip_sample`` traces, and the fit of a persistent lane's cost to the plain loop's.
+# The trip model (``pays_off``): packets of consecutive rays that ``trip_sample`` traces,
+# and the fit of a persistent lane's cost to the plain loop's.
 SAMPLE_PACKETS = 256
 # Any-hit queries are 5-10x shorter (25-70 ms against 100-500), and a sample's packets run
 # on one thread: a quarter of the packets keeps the sample near 1-2% of the query.
@@ -56,8 +56,8 @@ def use_persistent(
     ``traverse.packet_coherence(d)``, read only if the rule needs it (``traverse.query_loop``
     shares it). ``trips``: returns ``trip_sample``'s (trips a ray, SIMD efficiency) of the
     batch; where given, a query on incoherent rays in a large tree takes persistent lanes
-    only where ``pays_off`` says so (closest hit since 198e8da, any hit since: one fit
-    serves both, README lever table)."""
+    only where ``pays_off`` says so (closest hit since 198e8da, any hit since abcd8b9:
+    one fit serves both, README lever table)."""
     mode = tv.OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, tv.Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -104,11 +104,11 @@ def sample_packets(any_hit: bool) -> int:
 
 def trip_sample(wb, o, d, tmin, tmax, active=True, any_hit: bool = False) -> tuple[float, float]:
     """(mean loop trips a ray, SIMD efficiency) of the plain loop's query (closest or
-    ``any_hit``) on
-    ``sample_packets`` packets of consecutive rays spread evenly over the batch (whole
-    packets, as the loop groups them: efficiency = mean trips / mean of each packet's
-    longest). A replayed query with counters: 1-2.5 ms next to closest-hit queries of
-    100-500 ms, 0.4-2.4 ms per traced subset of an any-hit query (one-off timing)."""
+    ``any_hit``) on ``sample_packets`` packets of consecutive rays spread evenly over the
+    batch (whole packets, as the loop groups them: efficiency = mean trips / mean of each
+    packet's longest). A replayed query with counters (one-off timings): 1.5-6.5 ms next
+    to closest-hit queries of 100-500 ms; for any hit, 64 packets, 0.5-1.2 ms (0.3 ms of
+    kernels) next to queries of 25-70 ms."""
     T = tv._wide_types(wb, o)
     packets = dr.width((o, d, tmin, tmax)) // tv.PACKET
     if packets == 0:

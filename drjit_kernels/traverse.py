@@ -720,8 +720,9 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active,
                 hit_only: bool = False):  # fmt: skip
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
-    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris, iters) (any hit, ``_occluded_refs``;
-    with ``hit_only``, a Bool in place of ``ref``, which a replayed loop then computes in
+    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris, iters) (any hit; iters for
+    ``persistent.trip_sample``, ``_occluded_refs`` keeps the first three; with
+    ``hit_only``, a Bool in place of ``ref``, which a replayed loop then computes in
     its own kernel rather than a second one over every ray: 0.2 ms of the Cornell box's
     13-ms camera query, and it writes a byte per ray instead of four).
 
