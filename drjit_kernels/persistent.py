@@ -80,8 +80,8 @@ def use_persistent(
 
 
 def pays_off(trips: float, efficiency: float) -> bool:
-    """Whether persistent lanes beat the plain loop on a closest-hit batch whose rays take
-    ``trips`` plain-loop trips on average at SIMD ``efficiency`` (``trip_sample``).
+    """Whether persistent lanes beat the plain loop on a batch (closest or any hit) whose
+    rays take ``trips`` plain-loop trips on average at SIMD ``efficiency`` (``trip_sample``).
 
     The plain loop's packet runs as long as its slowest ray, ``trips / efficiency`` trips;
     a persistent lane pays about ``TRIP_SLOPE`` of a trip per trip of its ray plus a

@@ -63,7 +63,7 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
-    from .cmd_bench_trace import COHERENT_FLAGS, pick_run
+    from .cmd_bench_trace import COHERENT_FLAGS, _time, pick_run
     from .rays import _mi_ray
 
     on = mi.Bool(True)
@@ -82,16 +82,13 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
         theirs["a", f] = lambda f=f: scene.ray_test(ray, mi.Bool(f), on)
 
     def timed(fn) -> float:
+        if clock is not None:  # bench-trace's timer, on the same clock
+            return _time(fn, clock)
         dr.sync_thread()
-        if clock is None:
-            dr.kernel_history()  # drop what earlier launches left
-            dr.eval(fn())
-            dr.sync_thread()
-            return 1e-3 * sum(k.get("execution_time", 0.0) for k in dr.kernel_history())
-        t0 = clock()
+        dr.kernel_history()  # drop what earlier launches left
         dr.eval(fn())
         dr.sync_thread()
-        return clock() - t0
+        return 1e-3 * sum(k.get("execution_time", 0.0) for k in dr.kernel_history())
 
     out, ref = {}, None
     for v, opts in variants.items():  # warm-up, and the agreement check
