@@ -93,7 +93,7 @@ def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None =
         return stride if stride > 1 and _has_leaders(dr.width(d[0]), stride) else 0
     if not _has_leaders(dr.width(d[0]), 0) or dr.width(wb.node_child) // wb.width < MIN_NODES:
         return 0
-    return STRIDE[(coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT]
+    return STRIDE[tv.is_coherent(d, coherence)]
 
 
 def _has_leaders(n: int, stride: int) -> bool:

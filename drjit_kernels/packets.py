@@ -58,8 +58,7 @@ def use_packets(
         return 0
     if dr.width(wb.node_child) // wb.width < MIN_NODES:
         return 0
-    coherent = (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT
-    return K_DEFAULT if coherent else 0
+    return K_DEFAULT if tv.is_coherent(d, coherence) else 0
 
 
 class _Packet:

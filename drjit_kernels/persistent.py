@@ -70,7 +70,7 @@ def use_persistent(
     if dr.width(d[0]) < 4 * tv.PACKET:
         return False
     big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
-    if not big or (coherence or (lambda: tv.packet_coherence(d)))() >= tv.COHERENT:
+    if not big or tv.is_coherent(d, coherence):
         return False
     # A batch of fewer rays than a full sample would have its sample trace all of it
     # once more, for a choice that moves little time: it keeps the lanes unweighed.

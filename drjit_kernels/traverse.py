@@ -1467,6 +1467,13 @@ def packet_coherence(d) -> float:
     return float(_coherence(packets, d)[0])
 
 
+def is_coherent(d, coherence: Callable[[], float] | None = None) -> bool:
+    """Whether rays with directions ``d`` are coherent (``packet_coherence`` >=
+    ``COHERENT``): the test the loop rules share, on ``coherence``'s cached read where a
+    caller (``query_loop``) hands one down, else on a read of its own."""
+    return (coherence or (lambda: packet_coherence(d)))() >= COHERENT
+
+
 def _coherence(packets: int, d):
     """``packet_coherence`` of ``d`` (``packets``: its whole packets, a Python value, so
     a recording's key), as a 1-wide Float."""
