@@ -6,6 +6,7 @@ same code runs on the CPU (LLVM) and on a GPU (CUDA).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any
@@ -92,14 +93,31 @@ def key_text(x: Any) -> str:
     (``tests/test_build.py::test_frozen_calls_tell_repeated_values_apart``), and a
     traversal switch set in-process (``quantised`` "1" then "0", among ``OPTS``'s other
     "0"s and "1"s) replayed the previous setting's loop. A string first in the
-    arguments is never such a repeat, so it keys every recording on all the values."""
-    if isinstance(x, (tuple, list)):
-        return "(" + ",".join(key_text(v) for v in x) + ")"
-    if isinstance(x, dict):
-        return "{" + ",".join(f"{k!r}:{key_text(v)}" for k, v in x.items()) + "}"
-    if x is None or isinstance(x, (bool, int, float, str)):
+    arguments is never such a repeat, so it keys every recording on all the values.
+
+    Each value's kind is looked up by its type (``_kind``, cached): ``isinstance`` on a
+    Dr.Jit array against Python's types cost ~2 us, and a traversal call's ~35 arrays
+    and ~60 plain values took 0.12-0.14 ms (three calls per any-hit query: 0.3 ms of
+    museum-composite's 4-5 ms camera query; a one-off timing)."""
+    kind = _kind(type(x))
+    if kind == "plain":
         return repr(x)
+    if kind == "seq":
+        return "(" + ",".join(map(key_text, x)) + ")"
+    if kind == "map":
+        return "{" + ",".join(f"{k!r}:{key_text(v)}" for k, v in x.items()) + "}"
     return type(x).__name__  # arrays and other objects: Dr.Jit keys their layout
+
+
+@functools.cache
+def _kind(t: type) -> str:
+    """How ``key_text`` writes a value of type ``t``: "seq" (tuples, lists), "map"
+    (dicts), "plain" (None, numbers, strings: by ``repr``) or "other" (by type name)."""
+    if issubclass(t, (tuple, list)):
+        return "seq"
+    if issubclass(t, dict):
+        return "map"
+    return "plain" if t is type(None) or issubclass(t, (bool, int, float, str)) else "other"
 
 
 def scratch(t: type, n: int) -> Any:

@@ -740,7 +740,9 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     else:
         width, queue = _batch_key(loop, _wide_types(wb, o), dr.width((o, d, tmin, tmax)))
-        key = (loop, any_hit, counters, k, tuple(OPTS.items()), width, dr.thread_count(),
+        # The options as one string (``OPTS``'s values are strings): element by element
+        # they were 80 of the ~150 values ``backend.key_text`` writes for each call.
+        key = (loop, any_hit, counters, k, repr(tuple(OPTS.items())), width, dr.thread_count(),
                wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
                tuple(wb.bounds_hi), fold)  # fmt: skip
         arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64,

@@ -160,6 +160,23 @@ def test_frozen_calls_tell_repeated_values_apart() -> None:
     assert plain((0, 1, 0), x).numpy().tolist() == [2.0, 3.0]  # Dr.Jit 1.5's replay
 
 
+def test_key_text_tells_plain_values_apart() -> None:
+    """``backend.key_text`` (the first argument of every frozen call) differs wherever a
+    plain value differs, at any depth, ``True`` / ``1`` / ``1.0`` included, in its fast
+    form (tuples of plain values written by ``repr``) and its element form alike, and
+    writes arrays by their type only (Dr.Jit keys their layout)."""
+    from drjit.llvm import Float
+    from trbvh.drjit_kernels.backend import key_text
+
+    switches = [(("quantised", q), ("pop", "early")) for q in "10"]
+    plain = [(0, 1, 1), (0, 1, 0), (0, True, 1), (0, 1.0, 1), (0, "1", 1), (0, None, 1)]
+    keys = [*plain, ((0, 1), 1), *switches, (Float(1.0), 1), (Float(2.0, 3.0), 0)]
+    texts = [key_text(k) for k in keys]
+    assert len(set(texts)) == len(texts), texts
+    assert key_text((Float(1.0), 1)) == key_text((Float(5.0, 6.0), 1))  # the type only
+    assert key_text(((0, 1, 1), 2)) == key_text(((0, 1, 1), 2))
+
+
 def test_deterministic_across_runs_and_threads() -> None:
     pos, idx = random_soup(4000, seed=5)
     old = dr.thread_count()
