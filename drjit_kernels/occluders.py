@@ -259,7 +259,9 @@ def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
     turns down on the count, the decision was 14% of the query (kernel history). The
     bottom level itself is traced only once the count has not turned the passes down."""
     _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
-    ok = _rays(T, tv.adaptive_scaling(wb), *rays)[2]
+    # A traceable ray starts at the root and counts it, the others visit nothing: the
+    # count is the mask (``_rays``'s own took 0.13 ms of Python per query; one-off timing).
+    ok = nodes > 0
     w = _traceable(T, ok, dr.minimum(nodes, 0x7F) | (dr.minimum(tris, 0xFF) << 7))
     if not len(w):
         return None

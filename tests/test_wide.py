@@ -254,6 +254,26 @@ def _persistent_case(rng, n: int) -> tuple:
     return rays, active
 
 
+def test_counted_nodes_mark_the_traceable_rays(monkeypatch):
+    """With counters, a ray visits at least one node exactly where it can be traced
+    (``traverse._ray_ok``): ``occluders._traversal_ns`` reads the mask off the count.
+    Closest and any hit, the plain loop (counters take it), invalid and inactive lanes."""
+    rng = np.random.default_rng(41)
+    pos, idx = soup(rng, 500)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
+    rays, active = _persistent_case(rng, 3000)
+    o = Array3f(*(Float(rays[:, k]) for k in range(3)))
+    d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
+    t0, t1 = Float(rays[:, 6]), Float(rays[:, 7])
+    T = traverse._wide_types(wb, o)
+    ok = traverse._ray_ok(T, traverse._Ray(T, o, d, t0), d, t1, Bool(active)).numpy()
+    assert 0 < ok.sum() < len(ok)
+    _, nodes, _ = traverse.occluded(wb, o, d, t0, t1, counters=True, active=Bool(active))
+    assert np.array_equal(nodes.numpy() > 0, ok)
+    hit = traverse.intersect(wb, o, d, t0, t1, counters=True, active=Bool(active))
+    assert np.array_equal(hit.nodes.numpy() > 0, ok)
+
+
 def _query(wb, rays, active, any_hit: bool):
     o = Array3f(*(Float(rays[:, k]) for k in range(3)))
     d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
