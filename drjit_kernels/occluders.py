@@ -241,7 +241,9 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
     (``_traversal_ns``, from a counted sample of the bottom level), before the bottom
     level is gathered or traced, then on the popular set's replay (``_worth_it``)."""
     bottom = len(sizes) - 1
-    full = _traversal_ns(T, wb, level(bottom, -(-sizes[bottom] // COST_SAMPLE)), coherent)
+    every = -(-sizes[bottom] // COST_SAMPLE)  # ``level(bottom, every)``'s rays
+    full = _traversal_ns(wb, level(0), -(-sizes[bottom] // every), every * stride**bottom,
+                         coherent)  # fmt: skip
     if full is None or _fixed_ns(full, stride, sizes[0]) + 2 * TEST_NS >= GAIN * full:
         return None, None  # not even if the first test decided every ray
     rays = level(bottom)
@@ -250,19 +252,17 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
     return (ref, popular) if popular is not None else (None, None)
 
 
-def _traversal_ns(T, wb, rays: tuple, coherent: bool) -> float | None:
-    """A full traversal's cost per ray (ns), from ``rays`` traced with counters (None if
-    none of them can be traced). The cost model counts at most ``COST_SAMPLE`` rays of
+def _traversal_ns(wb, rays: tuple, count: int, step: int, coherent: bool) -> float | None:
+    """A full traversal's cost per ray (ns), from the rays ``step * arange(count)`` of
+    ``rays`` (o, d, tmin, tmax, active) traced with counters (``traverse.counted_words``;
+    None if none of them can be traced). The cost model counts at most ``COST_SAMPLE`` rays of
     the bottom level, not all of them: counted, the whole bottom level took the plain
     loop on rays ``stride**L`` apart (camera rays on kitchen and conference: 15,625 of
     1M, 1.3-2.3 ms of kernels), and on museum-composite's camera rays, which the model
     turns down on the count, the decision was 14% of the query (kernel history). The
     bottom level itself is traced only once the count has not turned the passes down."""
-    _, nodes, tris = tv._occluded_refs(wb, *rays[:4], True, rays[4], False)
-    # A traceable ray starts at the root and counts it, the others visit nothing: the
-    # count is the mask (``_rays``'s own took 0.13 ms of Python per query; one-off timing).
-    ok = nodes > 0
-    w = _traceable(T, ok, dr.minimum(nodes, 0x7F) | (dr.minimum(tris, 0xFF) << 7))
+    w = np.asarray(tv.counted_words(wb, *rays, count, step))
+    w = w[(w & 1) != 0] >> 1
     if not len(w):
         return None
     return UNIT_NS[coherent] * float(NODE_TESTS * (w & 0x7F).mean() + (w >> 7).mean())

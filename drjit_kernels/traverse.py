@@ -743,11 +743,8 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
         # The options as one string (``OPTS``'s values are strings): element by element
         # they were 80 of the ~150 values ``backend.key_text`` writes for each call.
         key = (loop, any_hit, counters, k, repr(tuple(OPTS.items())), width, dr.thread_count(),
-               wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
-               tuple(wb.bounds_hi), fold)  # fmt: skip
-        arrays = (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64,
-                  wb.root, wb.level1)  # fmt: skip
-        out = _frozen(_wide_replayed)(key, arrays, o, d, tmin, tmax, active, queue)
+               *_tree_key(wb), fold)  # fmt: skip
+        out = _frozen(_wide_replayed)(key, _tree_arrays(wb), o, d, tmin, tmax, active, queue)
         first = out["hit"] if fold else out.get("ref")
         counts = tuple(out.get(f) for f in ("nodes", "tris", "iters"))
         ans = (first, *counts) if any_hit else Hit(**out)
@@ -794,19 +791,66 @@ def _frozen(fn):
 def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, queue) -> dict:
     """The body ``_wide_query`` records: its answer's arrays by name (a frozen function
     returns arrays, not None), so the answer is finished in the loop's kernel."""
-    from .wide import WideBvh
-
-    loop, any_hit, counters, k, _, _, _, width, stack_bound, ntri, lo, hi, fold = key
-    box, child, tri, ref_tri, node_q, child64, root, level1 = arrays
-    # A tree of the recording's own (its report dict is no part of any key).
-    wb = WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi,
-                 root=root, level1=level1)  # fmt: skip
+    loop, any_hit, counters, k, _, _, _, *tree, fold = key
+    wb = _tree_of(tree, arrays)
     ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active, queue)
     if fold:  # ``hit_only``: the Bool instead of the reference (``_wide_query``)
         ans = (ans[0] != NONE, *ans[1:])
     names = ("hit" if fold else "ref", "nodes", "tris", "iters")
     fields = dict(zip(names, ans, strict=True)) if any_hit else vars(ans)
     return {name: x for name, x in fields.items() if x is not None}
+
+
+def _tree_key(wb) -> tuple:
+    """A wide tree's scalars, the part of a recording's key that ``_tree_of`` reads."""
+    return (wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
+            tuple(wb.bounds_hi))  # fmt: skip
+
+
+def _tree_arrays(wb) -> tuple:
+    """A wide tree's arrays, a recording's inputs that ``_tree_of`` reads."""
+    return (wb.node_box, wb.node_child, wb.tri, wb.ref_tri, wb.node_q, wb.child64, wb.root,
+            wb.level1)  # fmt: skip
+
+
+def _tree_of(tree: tuple, arrays: tuple):
+    """The tree of ``_tree_key`` and ``_tree_arrays`` inside a recording: a tree of the
+    recording's own (its report dict is no part of any key)."""
+    from .wide import WideBvh
+
+    width, stack_bound, ntri, lo, hi = tree
+    box, child, tri, ref_tri, node_q, child64, root, level1 = arrays
+    return WideBvh(width, box, child, tri, ref_tri, ntri, stack_bound, node_q, child64, lo, hi,
+                   root=root, level1=level1)  # fmt: skip
+
+
+def counted_words(wb, o, d, tmin, tmax, active, count: int, step: int):
+    """One UInt32 per ray of the sample ``step * arange(count)`` of the batch: bit 0 set
+    where the ray can be traced, then its any-hit node visits (7 bits) and triangle
+    tests (8 bits), saturated, on the plain loop with counters. One recording of the
+    gather, the loop and the packing (``dr.freeze``, as ``_wide_query``), so the caller's
+    read-back is the only sync: apart, they were three kernels, a second dispatch and
+    ~0.3 ms of Python per any-hit query (``occluders._traversal_ns``; one-off timing).
+    A traceable ray starts at the root and counts it, the others visit nothing, so the
+    count is the mask (``tests/test_wide.py::test_counted_nodes_mark_the_traceable_rays``)."""
+    if not _replays(o, d, tmin, tmax):
+        return _counted_sample(wb, (o, d, tmin, tmax, active), count, step)
+    key = (repr(tuple(OPTS.items())), dr.thread_count(), count, step, *_tree_key(wb))
+    return _frozen(_counted_replayed)(key, _tree_arrays(wb), o, d, tmin, tmax, active)["w"]
+
+
+def _counted_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
+    """The body ``counted_words`` records."""
+    _, _, count, step, *tree = key
+    return {"w": _counted_sample(_tree_of(tree, arrays), (o, d, tmin, tmax, active), count, step)}
+
+
+def _counted_sample(wb, rays: tuple, count: int, step: int):
+    """``counted_words``'s words, traced."""
+    T = _wide_types(wb, rays[0])
+    o, d, tmin, tmax, active = _gather_rays(dr.arange(T.UInt32, count) * step, *rays)
+    _, nn, nt, _ = _wide_answer("plain", wb, o, d, tmin, tmax, True, True, 1, active)
+    return T.UInt32(nn > 0) | (dr.minimum(nn, 0x7F) << 1) | (dr.minimum(nt, 0xFF) << 8)
 
 
 def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,

@@ -278,11 +278,14 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
 
     monkeypatch.setattr(traverse, "_occluded_refs", counted)
     monkeypatch.setattr(occluders, "COST_SAMPLE", 100)
+    sampled, words = [], traverse.counted_words
+    monkeypatch.setattr(traverse, "counted_words", lambda *a: sampled.append(a[-2:]) or words(*a))
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
-    # The batch, the cost model's counted sample (every 6th leader), the bottom level
-    # (512 leaders), the undecided rays: one coherence read.
-    assert len(traced) == 4 and traced[:3] == [4096, 86, 512] and 0 < traced[3] < 4096
+    # The batch, the bottom level (512 leaders), the undecided rays: one coherence read;
+    # before the bottom level, the cost model's counted sample (every 6th leader).
+    assert len(traced) == 3 and traced[:2] == [4096, 512] and 0 < traced[2] < 4096
+    assert sampled == [(86, 6 * 8)]
     assert len(reads) == 1
 
 
@@ -309,14 +312,15 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
     monkeypatch.setattr(traverse, "_wide_query", counted)
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
-    # The counted sample (plain: counters), the bottom level, the undecided rays.
+    # The bottom level, the undecided rays (the counted sample before them is
+    # ``traverse.counted_words``'s own recording of the plain loop).
     bottom = "persistent" if mode == "spread" else "plain"
-    assert loops[0] == ("plain", 512) and loops[1] == (bottom, 512)
-    assert loops[2][0] == "plain" and len(loops) == 3
+    assert loops[0] == (bottom, 512)
+    assert loops[1][0] == "plain" and len(loops) == 2
     # The report (bench-trace's loop column) traces its bottom level on the same loop.
     loops.clear()
     assert occluders.takes_passes(wb, o, d, t0, t1, 8)
-    assert loops == [("plain", 512), (bottom, 512)]
+    assert loops == [(bottom, 512)]
 
 
 @pytest.mark.parametrize("coherence", [1.0, 0.0])

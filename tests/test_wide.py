@@ -274,6 +274,30 @@ def test_counted_nodes_mark_the_traceable_rays(monkeypatch):
     assert np.array_equal(hit.nodes.numpy() > 0, ok)
 
 
+@pytest.mark.parametrize("freeze", ["1", "0"])
+def test_counted_words_pack_the_sampled_rays_counters(freeze, monkeypatch):
+    """``traverse.counted_words``: one word per ray of the sample ``step * arange(count)``,
+    traceable bit, node visits and triangle tests (saturated), those of the counted
+    any-hit query on the sampled rays themselves, replayed or traced (``freeze``)."""
+    rng = np.random.default_rng(43)
+    pos, idx = soup(rng, 500)
+    wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
+    rays, active = _persistent_case(rng, 3000)
+    _opts(monkeypatch, freeze=freeze)
+    cols = [Float(rays[:, k]) for k in range(8)]
+    args = (Array3f(*cols[:3]), Array3f(*cols[3:6]), cols[6], cols[7], Bool(active))
+    for count, step in ((300, 10), (7, 401), (300, 10)):  # the last one replays
+        w = traverse.counted_words(wb, *args, count, step).numpy()
+        sub = slice(0, count * step, step)
+        r = rays[sub]
+        sample = (Array3f(*r[:, :3].T), Array3f(*r[:, 3:6].T), Float(r[:, 6]), Float(r[:, 7]))
+        _, nodes, tris = traverse.occluded(wb, *sample, counters=True, active=Bool(active[sub]))
+        nodes, tris = nodes.numpy(), tris.numpy()
+        assert np.array_equal(w & 1, nodes > 0)
+        assert np.array_equal((w >> 1) & 0x7F, np.minimum(nodes, 0x7F))
+        assert np.array_equal(w >> 8, np.minimum(tris, 0xFF))
+
+
 def _query(wb, rays, active, any_hit: bool):
     o = Array3f(*(Float(rays[:, k]) for k in range(3)))
     d = Array3f(*(Float(rays[:, 3 + k]) for k in range(3)))
