@@ -740,9 +740,7 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     else:
         width, queue = _batch_key(loop, _wide_types(wb, o), dr.width((o, d, tmin, tmax)))
-        # The options as one string (``OPTS``'s values are strings): element by element
-        # they were 80 of the ~150 values ``backend.key_text`` writes for each call.
-        key = (loop, any_hit, counters, k, repr(tuple(OPTS.items())), width, dr.thread_count(),
+        key = (loop, any_hit, counters, k, opts_key(), width, dr.thread_count(),
                *_tree_key(wb), fold)  # fmt: skip
         out = _frozen(_wide_replayed)(key, _tree_arrays(wb), o, d, tmin, tmax, active, queue)
         first = out["hit"] if fold else out.get("ref")
@@ -801,6 +799,12 @@ def _wide_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, queue) -
     return {name: x for name, x in fields.items() if x is not None}
 
 
+def opts_key() -> str:
+    """``OPTS`` as one string, for a recording's key (its values are strings): element by
+    element they were 80 of the ~150 values ``backend.key_text`` wrote per call."""
+    return repr(tuple(OPTS.items()))
+
+
 def _tree_key(wb) -> tuple:
     """A wide tree's scalars, the part of a recording's key that ``_tree_of`` reads."""
     return (wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
@@ -827,28 +831,45 @@ def _tree_of(tree: tuple, arrays: tuple):
 def counted_words(wb, o, d, tmin, tmax, active, count: int, step: int):
     """One UInt32 per ray of the sample ``step * arange(count)`` of the batch: bit 0 set
     where the ray can be traced, then its any-hit node visits (7 bits) and triangle
-    tests (8 bits), saturated, on the plain loop with counters. One recording of the
-    gather, the loop and the packing (``dr.freeze``, as ``_wide_query``), so the caller's
-    read-back is the only sync: apart, they were three kernels, a second dispatch and
-    ~0.3 ms of Python per any-hit query (``occluders._traversal_ns``; one-off timing).
+    tests (8 bits), saturated, on the plain loop with counters; padded with untraceable
+    lanes (word 0) to ``count``'s power of two. One recording of the gather, the loop and
+    the packing (``dr.freeze``, as ``_wide_query``), so the caller's read-back is the
+    only sync: apart, they were three kernels, a second dispatch and ~0.3 ms of Python
+    per any-hit query (``occluders._traversal_ns``; one-off timing). ``count`` and
+    ``step`` are inputs, not literals, so a batch of a new size replays too.
     A traceable ray starts at the root and counts it, the others visit nothing, so the
     count is the mask (``tests/test_wide.py::test_counted_nodes_mark_the_traceable_rays``)."""
+    T = _wide_types(wb, o)
+    size = 1 << max(0, count - 1).bit_length()
+    sample = (dr.opaque(T.UInt32, count), dr.opaque(T.UInt32, step))
+    rays = (o, d, tmin, tmax, active)
     if not _replays(o, d, tmin, tmax):
-        return _counted_sample(wb, (o, d, tmin, tmax, active), count, step)
-    key = (repr(tuple(OPTS.items())), dr.thread_count(), count, step, *_tree_key(wb))
-    return _frozen(_counted_replayed)(key, _tree_arrays(wb), o, d, tmin, tmax, active)["w"]
+        return _counted_sample(wb, rays, size, *sample)
+    key = (opts_key(), dr.thread_count(), size, *_tree_key(wb))
+    return _frozen(_counted_replayed)(key, _tree_arrays(wb), *rays, sample)["w"]
 
 
-def _counted_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active) -> dict:
+def _counted_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, sample) -> dict:
     """The body ``counted_words`` records."""
-    _, _, count, step, *tree = key
-    return {"w": _counted_sample(_tree_of(tree, arrays), (o, d, tmin, tmax, active), count, step)}
+    _, _, size, *tree = key
+    return {"w": _counted_sample(_tree_of(tree, arrays), (o, d, tmin, tmax, active), size, *sample)}
 
 
-def _counted_sample(wb, rays: tuple, count: int, step: int):
-    """``counted_words``'s words, traced."""
+def _counted_sample(wb, rays: tuple, size: int, count, step):
+    """``counted_words``'s words, traced. Width-1 inputs (a broadcast ``tmin``) stay as
+    they are rather than widened to the batch (``_gather_rays``), whose width would be a
+    literal of the recording (Dr.Jit keys a recording on which inputs have width 1)."""
     T = _wide_types(wb, rays[0])
-    o, d, tmin, tmax, active = _gather_rays(dr.arange(T.UInt32, count) * step, *rays)
+    j = dr.arange(T.UInt32, size)
+    live = j < count
+    idx = dr.minimum(j, count - 1) * step
+
+    def g(x):
+        return x if dr.width(x) == 1 else dr.gather(type(x), x, idx)
+
+    o, d = ([g(T.Float(x[k])) for k in range(3)] for x in rays[:2])
+    tmin, tmax = (g(T.Float(x)) for x in rays[2:4])
+    active = g(T.Bool(rays[4])) & live
     _, nn, nt, _ = _wide_answer("plain", wb, o, d, tmin, tmax, True, True, 1, active)
     return T.UInt32(nn > 0) | (dr.minimum(nn, 0x7F) << 1) | (dr.minimum(nt, 0xFF) << 8)
 

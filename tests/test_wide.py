@@ -278,7 +278,9 @@ def test_counted_nodes_mark_the_traceable_rays(monkeypatch):
 def test_counted_words_pack_the_sampled_rays_counters(freeze, monkeypatch):
     """``traverse.counted_words``: one word per ray of the sample ``step * arange(count)``,
     traceable bit, node visits and triangle tests (saturated), those of the counted
-    any-hit query on the sampled rays themselves, replayed or traced (``freeze``)."""
+    any-hit query on the sampled rays themselves, replayed or traced (``freeze``), for
+    samples of new sizes (their counts are inputs of one recording per power of two) and
+    with a width-1 ``tmin`` and ``active``; the padding lanes are zero."""
     rng = np.random.default_rng(43)
     pos, idx = soup(rng, 500)
     wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
@@ -286,8 +288,14 @@ def test_counted_words_pack_the_sampled_rays_counters(freeze, monkeypatch):
     _opts(monkeypatch, freeze=freeze)
     cols = [Float(rays[:, k]) for k in range(8)]
     args = (Array3f(*cols[:3]), Array3f(*cols[3:6]), cols[6], cols[7], Bool(active))
-    for count, step in ((300, 10), (7, 401), (300, 10)):  # the last one replays
-        w = traverse.counted_words(wb, *args, count, step).numpy()
+    broadcast = (args[0], args[1], Float(0.0), args[3], Bool(True))  # width-1 tmin, active
+    for count, step, rays_of in ((300, 10, args), (7, 401, args), (290, 10, args),
+                                 (300, 10, broadcast), (260, 11, broadcast)):  # fmt: skip
+        if rays_of is broadcast:
+            rays[:, 6], active[:] = 0.0, True
+        w = traverse.counted_words(wb, *rays_of, count, step).numpy()
+        assert len(w) == 1 << (count - 1).bit_length() and not w[count:].any()  # padding
+        w = w[:count]
         sub = slice(0, count * step, step)
         r = rays[sub]
         sample = (Array3f(*r[:, :3].T), Array3f(*r[:, 3:6].T), Float(r[:, 6]), Float(r[:, 7]))
