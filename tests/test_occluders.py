@@ -310,17 +310,19 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
         return wide_query(loop, bvh, o, *args, **kwargs)
 
     monkeypatch.setattr(traverse, "_wide_query", counted)
+    sampled, words = [], traverse.counted_words
+    monkeypatch.setattr(traverse, "counted_words", lambda *a: sampled.append(a[-2]) or words(*a))
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
-    # The bottom level, the undecided rays (the counted sample before them is
-    # ``traverse.counted_words``'s own recording of the plain loop).
+    # The counted sample (``traverse.counted_words``' own recording of the plain loop:
+    # counters), the bottom level, the undecided rays.
     bottom = "persistent" if mode == "spread" else "plain"
-    assert loops[0] == (bottom, 512)
+    assert sampled == [512] and loops[0] == (bottom, 512)
     assert loops[1][0] == "plain" and len(loops) == 2
     # The report (bench-trace's loop column) traces its bottom level on the same loop.
     loops.clear()
     assert occluders.takes_passes(wb, o, d, t0, t1, 8)
-    assert loops == [(bottom, 512)]
+    assert sampled == [512, 512] and loops == [(bottom, 512)]
 
 
 @pytest.mark.parametrize("coherence", [1.0, 0.0])
