@@ -254,18 +254,19 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
 
 def _traversal_ns(wb, rays: tuple, count: int, step: int, coherent: bool) -> float | None:
     """A full traversal's cost per ray (ns), from the rays ``step * arange(count)`` of
-    ``rays`` (o, d, tmin, tmax, active) traced with counters (``traverse.counted_words``;
+    ``rays`` (o, d, tmin, tmax, active) traced with counters (``traverse.counted_sample``;
     None if none of them can be traced). The cost model counts at most ``COST_SAMPLE`` rays of
     the bottom level, not all of them: counted, the whole bottom level took the plain
     loop on rays ``stride**L`` apart (camera rays on kitchen and conference: 15,625 of
     1M, 1.3-2.3 ms of kernels), and on museum-composite's camera rays, which the model
     turns down on the count, the decision was 14% of the query (kernel history). The
     bottom level itself is traced only once the count has not turned the passes down."""
-    w = np.asarray(tv.counted_words(wb, *rays, count, step))
-    w = w[(w & 1) != 0] >> 1
-    if not len(w):
+    c = tv.counted_sample(wb, rays, True, count, step)
+    nodes, tris = np.asarray(c["nodes"]), np.asarray(c["tris"])
+    ok = nodes > 0  # the traceable rays (the padding lanes are not)
+    if not ok.any():
         return None
-    return UNIT_NS[coherent] * float(NODE_TESTS * (w & 0x7F).mean() + (w >> 7).mean())
+    return UNIT_NS[coherent] * float(NODE_TESTS * nodes[ok].mean() + tris[ok].mean())
 
 
 def _traceable(T, ok, word) -> np.ndarray:

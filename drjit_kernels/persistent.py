@@ -109,17 +109,13 @@ def trip_sample(wb, o, d, tmin, tmax, active=True, any_hit: bool = False) -> tup
     packet's longest). A replayed query with counters (one-off timings): 1.5-6.5 ms next
     to closest-hit queries of 100-500 ms; for any hit, 64 packets, 0.5-1.2 ms (0.3 ms of
     kernels) next to queries of 25-70 ms."""
-    T = tv._wide_types(wb, o)
     packets = dr.width((o, d, tmin, tmax)) // tv.PACKET
     if packets == 0:
         return 0.0, 1.0
     m = sample_packets(any_hit)
-    step = max(1, packets // m)
-    i = dr.arange(T.UInt32, min(packets, m) * tv.PACKET)
-    idx = (i // tv.PACKET) * (step * tv.PACKET) + i % tv.PACKET
-    so, sd, t0, t1, act = tv._gather_rays(idx, o, d, tmin, tmax, active)
-    ans = tv._wide_query("plain", wb, so, sd, t0, t1, any_hit, True, 1, act)
-    its = np.asarray(ans[3] if any_hit else ans.iters, dtype=np.float64).reshape(-1, tv.PACKET)
+    count, stride = min(packets, m) * tv.PACKET, max(1, packets // m) * tv.PACKET
+    c = tv.counted_sample(wb, (o, d, tmin, tmax, active), any_hit, count, stride, tv.PACKET)
+    its = np.asarray(c["iters"], dtype=np.float64)[:count].reshape(-1, tv.PACKET)
     peak = float(its.max(axis=1).mean())
     return float(its.mean()), float(its.mean() / peak) if peak else 1.0
 

@@ -720,8 +720,8 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active,
                 hit_only: bool = False):  # fmt: skip
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
-    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris, iters) (any hit; iters for
-    ``persistent.trip_sample``, ``_occluded_refs`` keeps the first three; with
+    ``wb``: a ``Hit`` (closest hit) or (ref, nodes, tris, iters) (any hit, the counters
+    None without ``counters``; ``_occluded_refs`` keeps the first three; with
     ``hit_only``, a Bool in place of ``ref``, which a replayed loop then computes in
     its own kernel rather than a second one over every ray: 0.2 ms of the Cornell box's
     13-ms camera query, and it writes a byte per ray instead of four).
@@ -828,41 +828,49 @@ def _tree_of(tree: tuple, arrays: tuple):
                    root=root, level1=level1)  # fmt: skip
 
 
-def counted_words(wb, o, d, tmin, tmax, active, count: int, step: int):
-    """One UInt32 per ray of the sample ``step * arange(count)`` of the batch: bit 0 set
-    where the ray can be traced, then its any-hit node visits (7 bits) and triangle
-    tests (8 bits), saturated, on the plain loop with counters; padded with untraceable
-    lanes (word 0) to ``count``'s power of two. One recording of the gather, the loop and
-    the packing (``dr.freeze``, as ``_wide_query``), so the caller's read-back is the
-    only sync: apart, they were three kernels, a second dispatch and ~0.3 ms of Python
-    per any-hit query (``occluders._traversal_ns``; one-off timing). ``count`` and
-    ``step`` are inputs, not literals, so a batch of a new size replays too.
-    A traceable ray starts at the root and counts it, the others visit nothing, so the
-    count is the mask (``tests/test_wide.py::test_counted_nodes_mark_the_traceable_rays``)."""
-    T = _wide_types(wb, o)
+def counted_sample(wb, rays: tuple, any_hit: bool, count: int, stride: int,
+                   run: int = 1) -> dict:  # fmt: skip
+    """The plain loop's counters ("nodes", "tris", "iters": UInt32, evaluated) of a closest
+    or ``any_hit`` query on a sample of the batch ``rays`` (o, d, tmin, tmax, active):
+    ``count`` rays in runs of ``run`` consecutive ones, ``stride`` rays apart (sample ray
+    ``j`` is batch ray ``(j // run) * stride + j % run``), padded with inactive lanes (all
+    counters 0) to ``count``'s power of two. The samples that steer a query's loop read it:
+    the shared occluders' cost model (single rays, ``occluders._traversal_ns``) and the
+    persistent lanes' trip model (whole packets, ``persistent.trip_sample``).
+
+    One recording of the gather and the loop (``dr.freeze``, as ``_wide_query``), with
+    ``count`` and ``stride`` as inputs, so a batch of a new size replays: gathered apart,
+    the occluders' sample was three kernels, a second dispatch and ~0.3 ms of Python per
+    any-hit query (one-off timing). A traceable ray starts at the root and counts it, the
+    others visit nothing, so ``nodes > 0`` marks the traceable rays
+    (``tests/test_wide.py::test_counted_nodes_mark_the_traceable_rays``)."""
+    T = _wide_types(wb, rays[0])
     size = 1 << max(0, count - 1).bit_length()
-    sample = (dr.opaque(T.UInt32, count), dr.opaque(T.UInt32, step))
-    rays = (o, d, tmin, tmax, active)
-    if not _replays(o, d, tmin, tmax):
-        return _counted_sample(wb, rays, size, *sample)
-    key = (opts_key(), dr.thread_count(), size, *_tree_key(wb))
-    return _frozen(_counted_replayed)(key, _tree_arrays(wb), *rays, sample)["w"]
+    sample = (dr.opaque(T.UInt32, count), dr.opaque(T.UInt32, stride))
+    if not _replays(*rays[:4]):
+        out = _counted(wb, rays, any_hit, size, run, *sample)
+        dr.eval(out)  # one kernel: read one by one, each read would rerun the loop
+        return out
+    key = (opts_key(), dr.thread_count(), any_hit, size, run, *_tree_key(wb))
+    return _frozen(_counted_replayed)(key, _tree_arrays(wb), *rays, sample)
 
 
 def _counted_replayed(key: tuple, arrays: tuple, o, d, tmin, tmax, active, sample) -> dict:
-    """The body ``counted_words`` records."""
-    _, _, size, *tree = key
-    return {"w": _counted_sample(_tree_of(tree, arrays), (o, d, tmin, tmax, active), size, *sample)}
+    """The body ``counted_sample`` records."""
+    _, _, any_hit, size, run, *tree = key
+    return _counted(_tree_of(tree, arrays), (o, d, tmin, tmax, active), any_hit, size, run,
+                    *sample)  # fmt: skip
 
 
-def _counted_sample(wb, rays: tuple, size: int, count, step):
-    """``counted_words``'s words, traced. Width-1 inputs (a broadcast ``tmin``) stay as
+def _counted(wb, rays: tuple, any_hit: bool, size: int, run: int, count, stride) -> dict:
+    """``counted_sample``'s counters, traced. Width-1 inputs (a broadcast ``tmin``) stay as
     they are rather than widened to the batch (``_gather_rays``), whose width would be a
     literal of the recording (Dr.Jit keys a recording on which inputs have width 1)."""
     T = _wide_types(wb, rays[0])
     j = dr.arange(T.UInt32, size)
     live = j < count
-    idx = dr.minimum(j, count - 1) * step
+    j = dr.minimum(j, count - 1)
+    idx = j // run * stride + j % run
 
     def g(x):
         return x if dr.width(x) == 1 else dr.gather(type(x), x, idx)
@@ -870,8 +878,9 @@ def _counted_sample(wb, rays: tuple, size: int, count, step):
     o, d = ([g(T.Float(x[k])) for k in range(3)] for x in rays[:2])
     tmin, tmax = (g(T.Float(x)) for x in rays[2:4])
     active = g(T.Bool(rays[4])) & live
-    _, nn, nt, _ = _wide_answer("plain", wb, o, d, tmin, tmax, True, True, 1, active)
-    return T.UInt32(nn > 0) | (dr.minimum(nn, 0x7F) << 1) | (dr.minimum(nt, 0xFF) << 8)
+    ans = _wide_answer("plain", wb, o, d, tmin, tmax, any_hit, True, 1, active)
+    nn, nt, ni = ans[1:] if any_hit else (ans.nodes, ans.tris, ans.iters)
+    return {"nodes": nn, "tris": nt, "iters": ni}
 
 
 def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,

@@ -278,14 +278,15 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
 
     monkeypatch.setattr(traverse, "_occluded_refs", counted)
     monkeypatch.setattr(occluders, "COST_SAMPLE", 100)
-    sampled, words = [], traverse.counted_words
-    monkeypatch.setattr(traverse, "counted_words", lambda *a: sampled.append(a[-2:]) or words(*a))
+    sampled, counted = [], traverse.counted_sample
+    monkeypatch.setattr(traverse, "counted_sample", lambda *a: sampled.append(a[2:]) or counted(*a))
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
     # The batch, the bottom level (512 leaders), the undecided rays: one coherence read;
     # before the bottom level, the cost model's counted sample (every 6th leader).
     assert len(traced) == 3 and traced[:2] == [4096, 512] and 0 < traced[2] < 4096
-    assert sampled == [(86, 6 * 8)]
+    # (trip samples of whole packets, persistent.trip_sample, pass their run of 16)
+    assert [a for a in sampled if len(a) == 3] == [(True, 86, 6 * 8)]
     assert len(reads) == 1
 
 
@@ -310,19 +311,19 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
         return wide_query(loop, bvh, o, *args, **kwargs)
 
     monkeypatch.setattr(traverse, "_wide_query", counted)
-    sampled, words = [], traverse.counted_words
-    monkeypatch.setattr(traverse, "counted_words", lambda *a: sampled.append(a[-2]) or words(*a))
+    sampled, counted = [], traverse.counted_sample
+    monkeypatch.setattr(traverse, "counted_sample", lambda *a: sampled.append(a[2:]) or counted(*a))
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
-    # The counted sample (``traverse.counted_words``' own recording of the plain loop:
+    # The counted sample (``traverse.counted_sample``'s own recording of the plain loop:
     # counters), the bottom level, the undecided rays.
     bottom = "persistent" if mode == "spread" else "plain"
-    assert sampled == [512] and loops[0] == (bottom, 512)
+    assert sampled == [(True, 512, 8)] and loops[0] == (bottom, 512)
     assert loops[1][0] == "plain" and len(loops) == 2
     # The report (bench-trace's loop column) traces its bottom level on the same loop.
     loops.clear()
     assert occluders.takes_passes(wb, o, d, t0, t1, 8)
-    assert sampled == [512, 512] and loops == [(bottom, 512)]
+    assert sampled == [(True, 512, 8)] * 2 and loops == [(bottom, 512)]
 
 
 @pytest.mark.parametrize("coherence", [1.0, 0.0])

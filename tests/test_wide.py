@@ -274,13 +274,15 @@ def test_counted_nodes_mark_the_traceable_rays(monkeypatch):
     assert np.array_equal(hit.nodes.numpy() > 0, ok)
 
 
+@pytest.mark.parametrize("any_hit", [True, False], ids=["any", "closest"])
 @pytest.mark.parametrize("freeze", ["1", "0"])
-def test_counted_words_pack_the_sampled_rays_counters(freeze, monkeypatch):
-    """``traverse.counted_words``: one word per ray of the sample ``step * arange(count)``,
-    traceable bit, node visits and triangle tests (saturated), those of the counted
-    any-hit query on the sampled rays themselves, replayed or traced (``freeze``), for
-    samples of new sizes (their counts are inputs of one recording per power of two) and
-    with a width-1 ``tmin`` and ``active``; the padding lanes are zero."""
+def test_counted_sample_gives_the_sampled_rays_counters(freeze, any_hit, monkeypatch):
+    """``traverse.counted_sample``: the node visits, triangle tests and loop trips of
+    every ray of the sample (single rays ``stride`` apart, or runs of 16 consecutive
+    ones), those of the counted query on the sampled rays themselves, closest or any
+    hit, replayed or traced (``freeze``), for samples of new sizes (their counts are
+    inputs of one recording per power of two) and with a width-1 ``tmin`` and
+    ``active``; the padding lanes count nothing."""
     rng = np.random.default_rng(43)
     pos, idx = soup(rng, 500)
     wb = wide.collapse(median_split_bvh(pos, idx), 4, quantised=True)
@@ -289,21 +291,29 @@ def test_counted_words_pack_the_sampled_rays_counters(freeze, monkeypatch):
     cols = [Float(rays[:, k]) for k in range(8)]
     args = (Array3f(*cols[:3]), Array3f(*cols[3:6]), cols[6], cols[7], Bool(active))
     broadcast = (args[0], args[1], Float(0.0), args[3], Bool(True))  # width-1 tmin, active
-    for count, step, rays_of in ((300, 10, args), (7, 401, args), (290, 10, args),
-                                 (300, 10, broadcast), (260, 11, broadcast)):  # fmt: skip
+    # The batch's own tmin and active first: the broadcast ones overwrite the reference's.
+    cases = [(300, 10, 1, args), (7, 401, 1, args), (290, 10, 1, args),
+             (160, 160, 16, args), (300, 10, 1, broadcast), (260, 11, 1, broadcast),
+             (96, 480, 16, broadcast)]  # fmt: skip
+    for count, stride, run, rays_of in cases:
         if rays_of is broadcast:
             rays[:, 6], active[:] = 0.0, True
-        w = traverse.counted_words(wb, *rays_of, count, step).numpy()
-        assert len(w) == 1 << (count - 1).bit_length() and not w[count:].any()  # padding
-        w = w[:count]
-        sub = slice(0, count * step, step)
+        c = traverse.counted_sample(wb, rays_of, any_hit, count, stride, run)
+        got = {k: v.numpy() for k, v in c.items()}
+        for v in got.values():  # padding
+            assert len(v) == 1 << (count - 1).bit_length() and not v[count:].any()
+        j = np.arange(count)
+        sub = j // run * stride + j % run
         r = rays[sub]
         sample = (Array3f(*r[:, :3].T), Array3f(*r[:, 3:6].T), Float(r[:, 6]), Float(r[:, 7]))
-        _, nodes, tris = traverse.occluded(wb, *sample, counters=True, active=Bool(active[sub]))
-        nodes, tris = nodes.numpy(), tris.numpy()
-        assert np.array_equal(w & 1, nodes > 0)
-        assert np.array_equal((w >> 1) & 0x7F, np.minimum(nodes, 0x7F))
-        assert np.array_equal(w >> 8, np.minimum(tris, 0xFF))
+        if any_hit:  # the any-hit loop itself: ``occluded`` returns no trip count
+            out = traverse._traverse_wide(wb, *sample, True, True, Bool(active[sub]))[1]
+            want = {"nodes": out[9], "tris": out[11], "iters": out[12]}
+        else:
+            h = traverse.intersect(wb, *sample, counters=True, active=Bool(active[sub]))
+            want = {"nodes": h.nodes, "tris": h.tris, "iters": h.iters}
+        for k, v in want.items():
+            assert np.array_equal(got[k][:count], v.numpy()), k
 
 
 def _query(wb, rays, active, any_hit: bool):
