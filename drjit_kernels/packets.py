@@ -122,6 +122,13 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
 
     cur = st[0]
     tops = tv._early_tops(T, wd, st[2], st[1], in_node)
+    culled = reach = None
+    if wd.cull:  # a node is out of reach once it is for every live ray of the lane
+        reach = dr.full(T.Float, -dr.inf, dr.width(cur))
+        for r in range(pk.k):
+            reach = dr.select(live[r], dr.maximum(reach, ts[r]), reach)
+        culled = tv._culled(wd, [*st, reach], in_node)
+        in_node = in_node & ~culled
     inner = in_node & ((cur & LEAF_BIT) == 0)
     w = wd.w
     # Every ray of a packet has ray 0's direction signs (``_Packet``): one octant fetch.
@@ -142,8 +149,10 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
             seen[j] = seen[j] | hr
             keys[j] = dr.select(hr & (tn[j] < keys[j]), tn[j], keys[j])
     hits = [a & b for a, b in zip(hits, seen, strict=True)]
-    s = [*st, None, None, None]  # t, nn, nb: unused by _descend
+    s = [*st, reach, None, None]  # nn, nb: unused by _descend
     tv._descend(T, wd, s, in_node, inner, hits, keys, kids, tops)
+    if culled is not None:
+        tv._skip_culled(T, s, culled, tops)
     st[:] = s[:5]
 
 
@@ -167,13 +176,13 @@ def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
     ray, as ``persistent.trace_persistent``; a ray whose direction signs differ from
     its lane's first ray is left a miss here (``add_strays`` traces it)."""
     T = tv._wide_types(wb, o)
-    wd = tv._WideData(T, wb, any_hit)
+    wd = tv._WideData(T, wb, any_hit, packets=True)
     pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
     m, zero = pk.m, dr.zeros(T.UInt32, pk.m)
     res0 = [[pk.t0[r], zero + NONE, dr.zeros(T.Float, m), dr.zeros(T.Float, m)]
             for r in range(k)]  # fmt: skip
     start = dr.select(_any(pk.ok), zero, NONE)  # the root is wide node 0
-    state = (start, zero, dr.alloc_local(T.UInt32, wd.stack_size), zero, zero,
+    state = (start, zero, tv.new_stack(T, wd, m), zero, zero,
              *[x for rr in res0 for x in rr])  # fmt: skip
 
     def unflat(flat) -> list:

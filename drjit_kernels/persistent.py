@@ -195,7 +195,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True, queue=Non
     idle = tv._Ray(T, [fz, fz, fz], [fz + 1, fz, fz], fz).state()  # placeholder constants
     chunk = queue_chunk(n)
     state = (zero + tv.NONE, zero, zero, zero + tv.NONE, zero,
-             dr.alloc_local(T.UInt32, wd.stack_size), zero, zero, fz, zero + tv.NONE, fz, fz,
+             tv.new_stack(T, wd, lanes), zero, zero, fz, zero + tv.NONE, fz, fz,
              zero, *idle)  # fmt: skip
 
     def swap(done, rid, nxt, end, cur, sp, tc, te, t, ref, u, v, *rs):

@@ -140,6 +140,7 @@ OPTS = {
     "occ_eager": "1",
     "root_tops": "none",
     "top_box": "float",
+    "cull": "plain",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -147,6 +148,12 @@ NONE = 0xFFFFFFFF  # "no reference": empty stack / finished ray; also prim on a 
 _EPS = 2.0**-24
 _GAMMA3 = 3 * _EPS / (1 - 3 * _EPS)
 BOX_FAR_SCALE = 1.0 + 2.0 * _GAMMA3
+# A stack entry is out of reach once its entry distance exceeds ``t`` by more than the
+# box test's and the triangle test's roundings together (``_culled``): a margin of ~6
+# float ulps, twice the box test's own (``BOX_FAR_SCALE``). With no margin, coincident
+# surfaces (the Cornell box's blocks on its floor) swapped hits 1-2 ulps apart (46 of
+# 100K random rays).
+CULL_SCALE = 1.0 + 4.0 * _GAMMA3
 
 
 @dataclass
@@ -1138,7 +1145,8 @@ class _WideData:
     """The arrays of a ``WideBvh`` as one backend's types, and the traversal's static
     parameters (``leaves_first``: see ``_node_step``)."""
 
-    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False) -> None:
+    def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False,
+                 packets: bool = False) -> None:  # fmt: skip
         from .wide import COUNT_SHIFT
 
         # The root visit's words (``_root_visit``) under ``OPTS["root"] = "broadcast"``;
@@ -1168,6 +1176,15 @@ class _WideData:
         self.any_hit = any_hit
         self.leaves_first = any_hit and OPTS["any_order"] == "leaves"
         self.leaves = 2 if OPTS["leaves"] == "2" else 1  # per while-while round
+        # Closest hit: stack entries carry their entry distance (``new_stack``), so a
+        # lane skips a node that a later hit has put out of reach (``_culled``). Under
+        # ``OPTS["cull"] = "plain"`` (the default) in the plain loop only: in persistent
+        # lanes and packets the wider stack and the extra selects cost more than the
+        # skipped visits save (README lever table).
+        mode = OPTS["cull"]
+        loop = "persistent" if persistent else "packets" if packets else "plain"
+        culls = mode == "1" or (mode == "plain" and loop == "plain")
+        self.cull = not any_hit and culls and OPTS["pop"] == "early"
 
 
 def reads_8bit(persistent: bool) -> bool:
@@ -1199,8 +1216,12 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
         # Each stack read costs Dr.Jit's test for a packet-uniform index (two horizontal
         # reductions and a branch) even where its mask is all false.
         tops = [T.UInt32(NONE) + dr.zeros(T.UInt32, dr.width(cur))] * 2
+        tops += [dr.full(T.Float, dr.inf, dr.width(cur))] * 2 if wd.cull else []
     else:
         tops = _early_tops(T, wd, stack, sp, in_node)
+    culled = _culled(wd, st, in_node) if wd.cull and top is None else None
+    if culled is not None:
+        in_node = in_node & ~culled
     inner = in_node & ((cur & LEAF_BIT) == 0)
     node, fetch = (top, True) if top is not None else (cur, inner)
     if top is not None and (wd.nq is None or OPTS["top_box"] == "float"):
@@ -1225,6 +1246,8 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     keys = [dr.select(h, tn, dr.inf) for h, tn in zip(hits, tns, strict=True)]
     st[:] = [cur, sp, stack, tc, te, t, nn, nb, *pend]
     _descend(T, wd, st, in_node, inner, hits, keys, kids, tops)
+    if culled is not None:
+        _skip_culled(T, st, culled, tops)
 
 
 def _wide_kids(T: _Types, wd: _WideData, node, fetch) -> list:
@@ -1264,7 +1287,12 @@ def _descend(
     nhit = dr.zeros(T.UInt32, dr.width(cur))
     for h in hits:
         nhit = dr.select(h, nhit + 1, nhit)
-    stack = _push(wd, stack, kids, sp, nhit, inner)
+    if wd.cull:
+        stack, curd = stack
+        stack = _push(wd, stack, [_entry(T, c, k) for c, k in zip(kids, keys, strict=True)],
+                      sp, nhit, inner)  # fmt: skip
+    else:
+        stack = _push(wd, stack, kids, sp, nhit, inner)
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
     if tops is None:
         popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
@@ -1272,12 +1300,23 @@ def _descend(
     else:
         # The stack's two top entries were read before this visit: every pop below is
         # a select, so no stack load waits on the node's box tests.
-        top1, top2 = tops
+        top1, top2, *dist = tops
         nxt = dr.select(inner & (nhit > 1), kids[1], top1)
         nxt = dr.select(inner & (nhit == 0), top2, nxt)
         sp = dr.select(inner & (nhit == 0) & (sp > 0), sp - 1, sp)
         cur = dr.select(inner, dr.select(nhit > 0, kids[0], top1), cur)
+        if wd.cull:  # the same selects on the entries' distances
+            nxtd = dr.select(inner & (nhit > 1), keys[1], dist[0])
+            nxtd = dr.select(inner & (nhit == 0), dist[1], nxtd)
+            curd = dr.select(inner, dr.select(nhit > 0, keys[0], dist[0]), curd)
+            # A lane that pops past a top entry already out of reach takes the second
+            # one now (the next step tests that one in turn, leaf or not).
+            past = inner & (nhit == 0) & ~(dist[0] <= t * CULL_SCALE)
+            cur, curd = dr.select(past, top2, cur), dr.select(past, dist[1], curd)
+            sp = dr.select(past & (sp > 0), sp - 1, sp)
     leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
+    if wd.cull and tops is not None:
+        leaf = leaf & ~past
     load = leaf
     if pend:  # two leaves per round: a lane that already holds one postpones this one
         load = leaf & (tc >= te)
@@ -1288,6 +1327,8 @@ def _descend(
     else:
         popped = nxt
         sp = dr.select(leaf & (sp > 0), sp - 1, sp)
+    if wd.cull:
+        stack = (stack, dr.select(leaf, nxtd, curd))
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
 
 
@@ -1314,6 +1355,49 @@ def _push(wd: _WideData, stack, kids, sp, nhit, inner):
     return dr.if_stmt((stack,), inner & (nhit > 1), write, lambda s: (s,), label="trbvh_push")[0]
 
 
+def new_stack(T: _Types, wd: _WideData, n: int):
+    """A lane's traversal stack, the loop state's ``stack`` slot: a ``dr.Local`` of node
+    references, or, where ``wd.cull``, (``dr.Local`` of UInt64 reference | entry distance
+    << 32, the distance of ``cur``), so pops can skip entries beyond the lane's ``t``.
+
+    Why: a closest-hit ray pushes every box it enters, and once it hits a triangle many
+    of them lie beyond that hit. Each such pop used to cost a node visit whose boxes all
+    miss, or a leaf's triangle tests (a numpy simulation of our nearest-first order,
+    1,500 rays: kitchen random rays 2.3 such pops per ray beside 6.2 node visits,
+    museum-composite 3.4 beside 13.8)."""
+    if not wd.cull:
+        return dr.alloc_local(T.UInt32, wd.stack_size)
+    return dr.alloc_local(T.UInt64, wd.stack_size), dr.zeros(T.Float, n)
+
+
+def _entry(T: _Types, ref, dist):
+    """A stack entry of ``new_stack``'s culling form: ``ref`` | ``dist``'s bits << 32."""
+    return T.UInt64(ref) | (T.UInt64(dr.reinterpret_array(T.UInt32, dist)) << 32)
+
+
+def _culled(wd: _WideData, st: list, in_node):
+    """Lanes ``in_node`` whose ``cur`` was entered beyond their ``t``: none of its
+    triangles can be nearer than the hit already found. The root (node 0) is never
+    culled, which also covers a persistent lane's fresh ray (its ``cur`` distance is left
+    from the ray before)."""
+    cur, t, curd = st[0], st[5], st[2][1]
+    return in_node & (cur != 0) & (cur != NONE) & (curd > t * CULL_SCALE)
+
+
+def _skip_culled(T: _Types, st: list, culled, tops: list) -> None:
+    """Pop lanes ``culled`` past their ``cur``: to the stack's top entry if it is within
+    reach, else to the second (tested at the next step in turn), so a run of out-of-reach
+    entries costs one step per two. ``st`` as in ``_node_step``, updated in place."""
+    cur, sp, (stack, curd), t = st[0], st[1], st[2], st[5]
+    top1, top2, d1, d2 = tops
+    take1 = (top1 != NONE) & (d1 <= t * CULL_SCALE)
+    st[0] = dr.select(culled, dr.select(take1, top1, top2), cur)
+    curd = dr.select(culled, dr.select(take1, d1, d2), curd)
+    down = dr.select(take1, sp - 1, dr.select(sp >= 2, sp - 2, 0))
+    st[1] = dr.select(culled, down, sp)
+    st[2] = (stack, curd)
+
+
 def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):
     """``_tops`` at the start of a node visit when ``OPTS["pop"]`` is "early", else None
     (``_descend`` then pops after the box tests)."""
@@ -1321,13 +1405,18 @@ def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):
 
 
 def _tops(T: _Types, wd: _WideData, stack, sp, mask):
-    """The stack's top and second entries (NONE where absent), read where ``mask``."""
-    out = []
+    """The stack's top and second entries (NONE where absent), read where ``mask``; where
+    ``wd.cull``, their entry distances follow (inf where absent)."""
+    local = stack[0] if wd.cull else stack
+    out, dist = [], []
     for depth in (1, 2):
         has = mask & (sp >= depth)
-        val = stack.read(_slot(sp - depth, wd.stack_size), has)
+        val = local.read(_slot(sp - depth, wd.stack_size), has)
+        if wd.cull:
+            dist.append(dr.select(has, dr.reinterpret_array(T.Float, T.UInt32(val >> 32)), dr.inf))
+            val = T.UInt32(val & 0xFFFFFFFF)
         out.append(dr.select(has, val, T.UInt32(NONE)))
-    return out
+    return out + dist
 
 
 def _leaf_range(wd: _WideData, leaf, mask, tc, te):
@@ -1452,6 +1541,8 @@ def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool)
     for i, _ in wd.level1[1:]:
         at1 |= cur == i
     on = _unhit(at1 & (tc >= te), ref, wd.any_hit)
+    if wd.cull:  # left to the next node step, which skips it
+        on = on & ~_culled(wd, st, on)
     _top_visit(T, wd, ray, st, counters, on, lambda cur: _Root.pick(wd.level1, cur), "trbvh_level1")
 
 
@@ -1487,7 +1578,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     state = (
         dr.select(ok, zero, NONE),  # cur: the root is wide node 0
         zero,  # sp
-        dr.alloc_local(T.UInt32, wd.stack_size),
+        new_stack(T, wd, n),
         zero,  # tri_cur
         zero,  # tri_end
         t0,  # t

@@ -733,7 +733,75 @@ def test_early_pops_agree(w, leaves, monkeypatch):
     """Reading the stack's two top entries before a node visit (``pop=early``) visits the
     same nodes in the same order as popping after the box tests (``_visits``)."""
     late = _visits(monkeypatch, w, 50 + w, pop="late", leaves=leaves)
-    _agree(late, _visits(monkeypatch, w, 50 + w, pop="early", leaves=leaves))
+    # Distance culling (``cull``) needs early pops, so it is off on both sides.
+    _agree(late, _visits(monkeypatch, w, 50 + w, pop="early", leaves=leaves, cull="0"))
+
+
+@pytest.mark.parametrize("w", [4, 8])
+def test_distance_culling_keeps_every_hit(w, monkeypatch):
+    """Skipping stack entries entered beyond the lane's ``t`` (``cull=1``: every loop)
+    finds the hits that visiting them finds (``cull=0``), on the plain loop, persistent
+    lanes and packets (``_visits``); the plain loop visits a subset of the nodes it
+    visited, in the same order, so no ray visits more, and fewer nodes in all."""
+    off = _visits(monkeypatch, w, 90 + w, cam=True, cull="0")
+    on = _visits(monkeypatch, w, 90 + w, cam=True, cull="1")
+    _agree(off[:3] + off[7:], on[:3] + on[7:])
+    assert np.all(on[3] <= off[3]) and on[3].sum() < 0.95 * off[3].sum()  # nodes
+    assert np.all(on[5] <= off[5])  # triangles
+    plain = _visits(monkeypatch, w, 90 + w, cam=True, cull="plain")
+    _agree(on[:7], plain[:7])  # the default culls in the plain loop
+
+
+def _coincident_floor(rng, n: int):
+    """Two tessellations of one floor (z = 0.25: a grid of ``n`` x ``n`` squares, and
+    fans of 7 triangles over 3 x 3 blocks of it) above small blocks: coplanar triangles
+    of different nodes, which a ray hits at ``t`` a rounding apart (the Cornell box's
+    blocks standing on its floor)."""
+    g = np.linspace(-1.0, 1.0, n + 1, dtype=np.float32)
+    x, y = np.meshgrid(g, g)
+    grid = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.25, np.float32)], 1)
+    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+    quads = np.stack([i, i + 1, i + n + 2, i + n + 1], 1)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    c = rng.uniform(-0.9, 0.9, (n * n // 9, 2))
+    ang = np.linspace(0, 2 * np.pi, 8)[:-1]
+    ring = np.stack([np.cos(ang), np.sin(ang)], 1) * 0.3
+    fan = [np.array([[*p, 0.25]]) for p in c]
+    fan = np.concatenate(
+        [np.concatenate([f, np.c_[f[0, :2] + ring, np.full(7, 0.25)]]) for f in fan]
+    )
+    base = len(grid) + 8 * np.arange(len(c))[:, None]
+    k = np.arange(7)
+    fans = np.stack([base + 0 * k, base + 1 + k, base + 1 + (k + 1) % 7], -1).reshape(-1, 3)
+    pos, idx = soup(rng, 200, spread=0.05)
+    pos[:, 2] = np.minimum(pos[:, 2], 0.2)
+    off = len(pos)
+    verts = np.concatenate([pos, grid, fan.astype(np.float32)])
+    return verts, np.concatenate([idx, tris + off, fans + off]).astype(np.uint32)
+
+
+def test_distance_culling_keeps_ties_on_coincident_surfaces(monkeypatch):
+    """On two coplanar tessellations of one floor, rays from above hit both at ``t`` a
+    rounding apart; culling keeps the margin of the box and triangle tests' roundings
+    (``traverse.CULL_SCALE``), so it picks the triangle that visiting every entry picks.
+    Without the margin, 46 of 100K random rays of the Cornell box changed triangle."""
+    rng = np.random.default_rng(11)
+    pos, idx = _coincident_floor(rng, 24)
+    wb = wide.collapse(build(pos, idx), 4, quantised=True)
+    rays = random_rays(rng, 20000)
+    rays[:, 0:3] = rng.uniform(-1.2, 1.2, (len(rays), 3))
+    rays[:, 2] = rng.uniform(0.5, 2.0, len(rays))
+    rays[:, 3:5] *= 0.4
+    rays[:, 5] = -np.abs(rays[:, 5]) - 0.3
+    rays[:, 3:6] /= np.linalg.norm(rays[:, 3:6], axis=1, keepdims=True)
+    out = {}
+    for cull in ("0", "1"):
+        _opts(monkeypatch, persistent="0", packets="0", cull=cull)
+        hit = trace(wb, rays, counters=True)
+        out[cull] = (hit.t.numpy(), _prims(hit), hit.nodes.numpy())
+    _agree(out["0"][:2], out["1"][:2])
+    assert (out["1"][1] >= 0).mean() > 0.5  # most rays hit the floor
+    assert out["1"][2].sum() < out["0"][2].sum()
 
 
 @pytest.mark.parametrize("w", [4, 8])
