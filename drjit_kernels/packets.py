@@ -127,7 +127,7 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
         reach = dr.full(T.Float, -dr.inf, dr.width(cur))
         for r in range(pk.k):
             reach = dr.select(live[r], dr.maximum(reach, ts[r]), reach)
-        culled = tv._culled(wd, [*st, reach], in_node)
+        culled = tv._culled(cur, st[2][1], reach, in_node)
         in_node = in_node & ~culled
     inner = in_node & ((cur & LEAF_BIT) == 0)
     w = wd.w
@@ -152,7 +152,7 @@ def _node_step(T, wd, pk: _Packet, st: list, ts: list, live: list, in_node) -> N
     s = [*st, reach, None, None]  # nn, nb: unused by _descend
     tv._descend(T, wd, s, in_node, inner, hits, keys, kids, tops)
     if culled is not None:
-        tv._skip_culled(T, s, culled, tops)
+        tv._skip_culled(s, culled, tops)
     st[:] = s[:5]
 
 

@@ -1219,7 +1219,7 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
         tops += [dr.full(T.Float, dr.inf, dr.width(cur))] * 2 if wd.cull else []
     else:
         tops = _early_tops(T, wd, stack, sp, in_node)
-    culled = _culled(wd, st, in_node) if wd.cull and top is None else None
+    culled = _culled(cur, stack[1], t, in_node) if wd.cull and top is None else None
     if culled is not None:
         in_node = in_node & ~culled
     inner = in_node & ((cur & LEAF_BIT) == 0)
@@ -1247,7 +1247,7 @@ def _node_step(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, in
     st[:] = [cur, sp, stack, tc, te, t, nn, nb, *pend]
     _descend(T, wd, st, in_node, inner, hits, keys, kids, tops)
     if culled is not None:
-        _skip_culled(T, st, culled, tops)
+        _skip_culled(st, culled, tops)
 
 
 def _wide_kids(T: _Types, wd: _WideData, node, fetch) -> list:
@@ -1293,6 +1293,7 @@ def _descend(
                       sp, nhit, inner)  # fmt: skip
     else:
         stack = _push(wd, stack, kids, sp, nhit, inner)
+    sp_in = sp  # before this visit's pushes and pops (``_reach_pop``)
     sp = dr.select(inner & (nhit > 1), sp + nhit - 1, sp)
     if tops is None:
         popped, sp = _pop(T, stack, sp, inner & (nhit == 0), wd.stack_size)
@@ -1309,13 +1310,15 @@ def _descend(
             nxtd = dr.select(inner & (nhit > 1), keys[1], dist[0])
             nxtd = dr.select(inner & (nhit == 0), dist[1], nxtd)
             curd = dr.select(inner, dr.select(nhit > 0, keys[0], dist[0]), curd)
-            # A lane that pops past a top entry already out of reach takes the second
-            # one now (the next step tests that one in turn, leaf or not).
-            past = inner & (nhit == 0) & ~(dist[0] <= t * CULL_SCALE)
-            cur, curd = dr.select(past, top2, cur), dr.select(past, dist[1], curd)
-            sp = dr.select(past & (sp > 0), sp - 1, sp)
+            # A lane with no hit child pops as a culled one does (``_reach_pop``): past
+            # a top entry already out of reach to the second, which the next step tests
+            # in turn, leaf or not.
+            pops = inner & (nhit == 0)
+            pc, pd, psp, past = _reach_pop(tops, sp_in, t)
+            cur, curd, sp = (dr.select(pops, a, b) for a, b in ((pc, cur), (pd, curd), (psp, sp)))
+            past = pops & past
     leaf = in_node & (cur != NONE) & ((cur & LEAF_BIT) != 0)
-    if wd.cull and tops is not None:
+    if wd.cull:
         leaf = leaf & ~past
     load = leaf
     if pend:  # two leaves per round: a lane that already holds one postpones this one
@@ -1375,27 +1378,32 @@ def _entry(T: _Types, ref, dist):
     return T.UInt64(ref) | (T.UInt64(dr.reinterpret_array(T.UInt32, dist)) << 32)
 
 
-def _culled(wd: _WideData, st: list, in_node):
-    """Lanes ``in_node`` whose ``cur`` was entered beyond their ``t``: none of its
-    triangles can be nearer than the hit already found. The root (node 0) is never
+def _culled(cur, curd, t, in_node):
+    """Lanes ``in_node`` whose ``cur`` was entered (at ``curd``) beyond their ``t``: none
+    of its triangles can be nearer than the hit already found. The root (node 0) is never
     culled, which also covers a persistent lane's fresh ray (its ``cur`` distance is left
     from the ray before)."""
-    cur, t, curd = st[0], st[5], st[2][1]
     return in_node & (cur != 0) & (cur != NONE) & (curd > t * CULL_SCALE)
 
 
-def _skip_culled(T: _Types, st: list, culled, tops: list) -> None:
-    """Pop lanes ``culled`` past their ``cur``: to the stack's top entry if it is within
-    reach, else to the second (tested at the next step in turn), so a run of out-of-reach
-    entries costs one step per two. ``st`` as in ``_node_step``, updated in place."""
-    cur, sp, (stack, curd), t = st[0], st[1], st[2], st[5]
+def _reach_pop(tops: list, sp, t) -> tuple:
+    """The pop of a lane under culling, from its stack's two top entries (``_tops``) and
+    ``sp`` before the pop: the top entry if it is within reach of ``t``, else the second
+    (NONE on an empty stack), which the next step tests in turn, so a run of out-of-reach
+    entries costs one step per two. Returns (cur, its distance, sp, took the second)."""
     top1, top2, d1, d2 = tops
     take1 = (top1 != NONE) & (d1 <= t * CULL_SCALE)
-    st[0] = dr.select(culled, dr.select(take1, top1, top2), cur)
-    curd = dr.select(culled, dr.select(take1, d1, d2), curd)
     down = dr.select(take1, sp - 1, dr.select(sp >= 2, sp - 2, 0))
-    st[1] = dr.select(culled, down, sp)
-    st[2] = (stack, curd)
+    return dr.select(take1, top1, top2), dr.select(take1, d1, d2), down, ~take1
+
+
+def _skip_culled(st: list, culled, tops: list) -> None:
+    """Pop lanes ``culled`` past their ``cur`` (``_reach_pop``). ``st`` as in
+    ``_node_step``, updated in place."""
+    cur, sp, (stack, curd), t = st[0], st[1], st[2], st[5]
+    pc, pd, psp, _ = _reach_pop(tops, sp, t)
+    st[:3] = [dr.select(culled, pc, cur), dr.select(culled, psp, sp),
+              (stack, dr.select(culled, pd, curd))]  # fmt: skip
 
 
 def _early_tops(T: _Types, wd: _WideData, stack, sp, mask):
@@ -1542,7 +1550,7 @@ def _level1_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool)
         at1 |= cur == i
     on = _unhit(at1 & (tc >= te), ref, wd.any_hit)
     if wd.cull:  # left to the next node step, which skips it
-        on = on & ~_culled(wd, st, on)
+        on = on & ~_culled(cur, st[2][1], st[5], on)
     _top_visit(T, wd, ray, st, counters, on, lambda cur: _Root.pick(wd.level1, cur), "trbvh_level1")
 
 
