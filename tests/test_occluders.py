@@ -261,6 +261,14 @@ def test_later_popular_phases_test_the_undecided_only(phases, coherence, monkeyp
         assert (lanes in (4096, 512)) == (start == 0) and 0 < lanes <= 4096
 
 
+def _record_samples(monkeypatch) -> list:
+    """The (any_hit, count, stride[, run]) of every ``traverse.counted_sample`` call from
+    now on, in a list that the calls append to; the samples themselves are taken."""
+    sampled, sample = [], traverse.counted_sample
+    monkeypatch.setattr(traverse, "counted_sample", lambda *a: sampled.append(a[2:]) or sample(*a))
+    return sampled
+
+
 def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
     """The rays no shared occluder decides are traced on the loop that the whole batch's
     ``packet_coherence`` picks, read once per query (a second read on the subset was a
@@ -278,8 +286,7 @@ def test_the_undecided_rays_take_the_batch_coherence(monkeypatch):
 
     monkeypatch.setattr(traverse, "_occluded_refs", counted)
     monkeypatch.setattr(occluders, "COST_SAMPLE", 100)
-    sampled, counted = [], traverse.counted_sample
-    monkeypatch.setattr(traverse, "counted_sample", lambda *a: sampled.append(a[2:]) or counted(*a))
+    sampled = _record_samples(monkeypatch)
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
     # The batch, the bottom level (512 leaders), the undecided rays: one coherence read;
@@ -311,8 +318,7 @@ def test_the_bottom_level_takes_the_incoherent_loop(mode, monkeypatch):
         return wide_query(loop, bvh, o, *args, **kwargs)
 
     monkeypatch.setattr(traverse, "_wide_query", counted)
-    sampled, counted = [], traverse.counted_sample
-    monkeypatch.setattr(traverse, "counted_sample", lambda *a: sampled.append(a[2:]) or counted(*a))
+    sampled = _record_samples(monkeypatch)
     ref = traverse._occluded_refs(wb, o, d, t0, t1)[0].numpy()
     assert np.array_equal(ref != traverse.NONE, want != traverse.NONE)
     # The counted sample (``traverse.counted_sample``'s own recording of the plain loop:

@@ -254,6 +254,13 @@ def _persistent_case(rng, n: int) -> tuple:
     return rays, active
 
 
+def _any_hit_counters(wb, o, d, tmin, tmax, active=True) -> dict:
+    """The counters of the any-hit loop itself, traced (``occluded`` returns no trip
+    count): its state's node visits, triangle tests and loop trips."""
+    out = traverse._traverse_wide(wb, o, d, tmin, tmax, True, True, active)[1]
+    return {"nodes": out[9], "tris": out[11], "iters": out[12]}
+
+
 def test_counted_nodes_mark_the_traceable_rays(monkeypatch):
     """With counters, a ray visits at least one node exactly where it can be traced
     (``traverse._ray_ok``): ``occluders._traversal_ns`` reads the mask off the count.
@@ -307,8 +314,7 @@ def test_counted_sample_gives_the_sampled_rays_counters(freeze, any_hit, monkeyp
         r = rays[sub]
         sample = (Array3f(*r[:, :3].T), Array3f(*r[:, 3:6].T), Float(r[:, 6]), Float(r[:, 7]))
         if any_hit:  # the any-hit loop itself: ``occluded`` returns no trip count
-            out = traverse._traverse_wide(wb, *sample, True, True, Bool(active[sub]))[1]
-            want = {"nodes": out[9], "tris": out[11], "iters": out[12]}
+            want = _any_hit_counters(wb, *sample, Bool(active[sub]))
         else:
             h = traverse.intersect(wb, *sample, counters=True, active=Bool(active[sub]))
             want = {"nodes": h.nodes, "tris": h.tris, "iters": h.iters}
@@ -599,9 +605,9 @@ def test_trip_sample_matches_the_counted_loop():
     assert got[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
     # Any hit: the counters of the any-hit loop itself (traced, not replayed, here).
     got_any = persistent.trip_sample(wb, o, d, 0.0, Float(np.inf), any_hit=True)
-    out = traverse._traverse_wide(wb, o, d, Float(0.0), Float(np.inf), True, True)[1]
+    its_any = _any_hit_counters(wb, o, d, Float(0.0), Float(np.inf))["iters"]
     m = persistent.ANY_SAMPLE_PACKETS
-    its = np.asarray(out[12], np.float64).reshape(-1, 16)[:: 600 // m][:m]
+    its = np.asarray(its_any, np.float64).reshape(-1, 16)[:: 600 // m][:m]
     assert got_any[0] == pytest.approx(its.mean())
     assert got_any[0] < got[0]  # any hit stops at its first hit
     assert got_any[1] == pytest.approx(its.mean() / its.max(axis=1).mean())
