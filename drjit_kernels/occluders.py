@@ -223,14 +223,20 @@ def _levels(T, wb, rays: tuple, stride: int) -> tuple:
             break
         sizes.append(nxt)
 
-    def level(j: int, every: int = 1) -> tuple:
-        """Level ``j``'s rays, or every ``every``-th of them."""
-        if j == 0 and every == 1:
+    def level(j: int) -> tuple:
+        """Level ``j``'s rays."""
+        if j == 0:
             return rays
-        idx = dr.arange(T.UInt32, -(-sizes[j] // every)) * (every * stride**j)
-        return tv._gather_rays(idx, *rays)
+        count, step = _picks(sizes, stride, j)
+        return tv._gather_rays(dr.arange(T.UInt32, count) * step, *rays)
 
     return sizes, level
+
+
+def _picks(sizes: list, stride: int, j: int, every: int = 1) -> tuple[int, int]:
+    """(count, step): level ``j``'s rays of ``_levels`` (or every ``every``-th of them)
+    are the batch's rays ``step * arange(count)``."""
+    return -(-sizes[j] // every), every * stride**j
 
 
 def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
@@ -241,9 +247,8 @@ def _sample(T, wb, sizes: list, level: Callable, stride: int, coherent: bool,
     (``_traversal_ns``, from a counted sample of the bottom level), before the bottom
     level is gathered or traced, then on the popular set's replay (``_worth_it``)."""
     bottom = len(sizes) - 1
-    every = -(-sizes[bottom] // COST_SAMPLE)  # ``level(bottom, every)``'s rays
-    full = _traversal_ns(wb, level(0), -(-sizes[bottom] // every), every * stride**bottom,
-                         coherent)  # fmt: skip
+    count, step = _picks(sizes, stride, bottom, -(-sizes[bottom] // COST_SAMPLE))
+    full = _traversal_ns(wb, level(0), count, step, coherent)
     if full is None or _fixed_ns(full, stride, sizes[0]) + 2 * TEST_NS >= GAIN * full:
         return None, None  # not even if the first test decided every ray
     rays = level(bottom)
