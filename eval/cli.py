@@ -24,6 +24,7 @@ COMMANDS = [
     "bench_trace",
     "bench_split",
     "bench_levers",
+    "bench_render",
 ]
 
 

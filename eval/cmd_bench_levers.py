@@ -42,7 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _parse(variant: str, opts: dict) -> dict:
+def parse_variant(variant: str, opts: dict) -> dict:
+    """``opts`` with the ``key=value[,key=value]`` overrides of ``variant``; a key that is
+    not one of ``opts`` is an error."""
     out = dict(opts)
     for kv in filter(None, variant.split(",")):
         key, sep, val = kv.partition("=")
@@ -63,7 +65,7 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
-    from .cmd_bench_trace import COHERENT_FLAGS, _time, pick_run
+    from .cmd_bench_trace import COHERENT_FLAGS, pick_run, time_query
     from .rays import _mi_ray
 
     on = mi.Bool(True)
@@ -83,7 +85,7 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
 
     def timed(fn) -> float:
         if clock is not None:  # bench-trace's timer, on the same clock
-            return _time(fn, clock)
+            return time_query(fn, clock)
         dr.sync_thread()
         dr.kernel_history()  # drop what earlier launches left
         dr.eval(fn())
@@ -123,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     from .rays import ray_set_draws
 
     base = dict(traverse.OPTS)
-    variants = {v: _parse(v, base) for v in args.variants or [""]}
+    variants = {v: parse_variant(v, base) for v in args.variants or [""]}
     ((name, scene),) = load_scenes([args.scene])
     st = scene_triangles(scene)
     # Quantised nodes as well, so the 'quantised' switch has something to read.

@@ -182,7 +182,9 @@ def _cpu_clock() -> float:
 CLOCKS = {"wall": time.perf_counter, "cpu": _cpu_clock}
 
 
-def _time(fn, clock=time.perf_counter) -> float:
+def time_query(fn, clock=time.perf_counter) -> float:
+    """Seconds on ``clock`` of ``fn()`` evaluated, between two syncs (the bench commands
+    share it)."""
     import drjit as dr
 
     _sync()
@@ -270,7 +272,7 @@ def bench_set(scene, accel, draws: list, repeat: int, coherent: str = "best",
         j = (i + 1) % len(draws)
         ray = draws[j]  # the queries read it
         for k, f in fns.items():
-            rates.setdefault(k, []).append(counts[j] / _time(f, CLOCKS[clock]) / 1e6)
+            rates.setdefault(k, []).append(counts[j] / time_query(f, CLOCKS[clock]) / 1e6)
     best = {k: pick_run(r, len(draws) > 1) for k, r in rates.items()}
     ray = draws[0]  # the statistics' rays
     n = counts[0]

@@ -554,3 +554,34 @@ def test_fresh_draws_report_the_median_run():
     times = [0.1, 0.5, 0.11]  # bench-levers: times, the least the best
     assert pick_run(times, fresh=False, best=min) == 0.1
     assert pick_run(times, fresh=True, best=min) == 0.11
+
+
+def test_bench_render_cli(capsys):
+    """``bench-render``: one row per variant, both accels render the same image (the
+    agreement column), the switches restored; a bad switch or film size is an error."""
+    from trbvh.drjit_kernels import traverse
+
+    args = ["bench-render", "cornell-box", "--res", "24", "16", "--spp", "2", "--repeat", "1",
+            "--variant", "cull=0"]  # fmt: skip
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    rows = [r.split("|") for r in out.splitlines() if r.startswith("| cornell-box")]
+    assert [r[3].strip() for r in rows] == ["defaults", "cull=0"]
+    assert all(r[2].strip() == "24x16, 2 spp" for r in rows)
+    assert all(float(r[k]) > 0 for r in rows for k in (4, 5, 6, 7, 8))
+    assert all(float(r[10].strip(" %")) >= 99.0 for r in rows)
+    assert machine.describe() in out
+    assert traverse.OPTS["cull"] == "plain"
+    assert cli.main(["bench-render", "cornell-box", "--variant", "warp=9"]) == 2
+    assert cli.main(["bench-render", "cornell-box", "--res", "0", "8"]) == 2
+
+
+def test_render_agreement_counts_pixels():
+    from trbvh.eval.cmd_bench_render import agreement
+
+    ref = np.ones((2, 2, 3), dtype=np.float32)
+    img = ref.copy()
+    img[0, 0, 2] += 2e-3  # one channel of one pixel out of tolerance
+    img[1, 1] += 5e-4
+    assert agreement(img, ref) == 0.75
+    assert agreement(100 * ref + 0.05, 100 * ref) == 1.0  # relative above 1
