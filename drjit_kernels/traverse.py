@@ -766,11 +766,17 @@ def _batch_key(loop: str, T: _Types, n: int) -> tuple:
     ``persistent.full_lanes()`` rays) are keyed on their power-of-two size class, with the
     count as an input, and the plain loop on nothing (its kernels read the rays, so a
     replay follows their width): a renderer's next bounce, whose ray count is new, then
-    replays instead of recording (tens of ms). The packet loop's lane count is a literal."""
+    replays instead of recording (tens of ms). The packet loop's lane count is a literal.
+
+    The class is the least power of two *above* ``n``: a recording made on a batch that
+    filled its class exactly (65,536 rays, say), replayed inside an evaluated
+    ``dr.while_loop`` with ``compress=True`` on the next, smaller batch, returned results
+    at the recorded width; recorded below its class, a batch replays at its own width
+    (``tests/test_adapter.py::test_persistent_replay_in_a_compressed_loop``)."""
     if loop == "plain":
         return None, None
     if loop == "persistent" and n >= _late("persistent").full_lanes():
-        size = size_class(n)
+        size = size_class(n + 1)
         chunk = _late("persistent").queue_chunk(n)
         return ("queue", size, chunk), (dr.opaque(T.UInt32, n), size)
     return n, None

@@ -585,3 +585,34 @@ def test_render_agreement_counts_pixels():
     img[1, 1] += 5e-4
     assert agreement(img, ref) == 0.75
     assert agreement(100 * ref + 0.05, 100 * ref) == 1.0  # relative above 1
+
+
+@needs_builder
+def test_persistent_replay_in_a_compressed_loop(monkeypatch):
+    """A wavefront path loop (``dr.while_loop(mode="evaluated", compress=True)``) hands
+    each bounce fewer rays. Persistent lanes recorded on a batch that filled its size
+    class exactly, then replayed on the next, smaller one, returned results at the
+    recorded width (a failed ``dr.select`` in ``_preliminary``; ``traverse._batch_key``):
+    each bounce's answers are as wide as its rays."""
+    from trbvh.drjit_kernels import persistent, traverse
+    from trbvh.eval.rays import _mi_ray, ray_set_draws
+    from trbvh.plugin.triangles import scene_triangles
+
+    monkeypatch.setitem(traverse.OPTS, "persistent", "1")
+    scene = small_cornell()
+    st = scene_triangles(scene)
+    acc = TrbvhAccel(scene, triangles=st)
+    n = 2 << (persistent.full_lanes() - 1).bit_length()  # a power of two, above full lanes
+    ray = _mi_ray(ray_set_draws(scene, st.positions, st.indices, n, 1)[0]["random"])
+    widths = []
+
+    def body(ray, active, i):
+        pi = acc.ray_intersect_preliminary(ray, active)
+        widths.append((dr.width(ray.o), dr.width(pi.t)))
+        keep = dr.arange(mi.UInt32, dr.width(ray.o)) % 50 != 3  # 2% fewer rays a bounce
+        return ray, active & pi.is_valid() & keep, i + 1
+
+    state = (ray, dr.full(mi.Bool, True, n), dr.zeros(mi.UInt32, n))
+    dr.while_loop(state, lambda r, a, i: a & (i < 3), body, mode="evaluated", compress=True)
+    assert len(widths) == 3 and widths[0] == (n, n)
+    assert all(a == b for a, b in widths) and widths[2][0] < widths[1][0] < n
