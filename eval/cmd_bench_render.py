@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -66,9 +67,11 @@ def load_frames(paths: list[str], res: tuple[int, int]) -> list[tuple[str, objec
             out.append((p, mi.load_dict(d), {}))
         else:
             files.append(p)
-    for f in corpus_paths(files):
-        scene, params, _ = load_scene(f, res)
-        out.append((f.split("/")[-2] if f.endswith("scene.xml") else f, scene, params))
+    for f in map(Path, corpus_paths(files)):
+        if f.suffix.lower() != ".xml":  # a mesh alone has no camera or lights to render
+            raise ValueError(f"bench-render needs a scene .xml, not {f}")
+        scene, params, _ = load_scene(str(f), res)
+        out.append((f.parent.name, scene, params))
     return out
 
 
@@ -80,7 +83,6 @@ def agreement(img: np.ndarray, ref: np.ndarray) -> float:
 
 def _frames(scene, integ, spp: int, repeat: int, clock) -> tuple[float, float, np.ndarray]:
     """(first frame s, best of ``repeat`` later frames s, the first frame's image)."""
-    import drjit as dr
     import mitsuba as mi
 
     from .cmd_bench_trace import time_query
@@ -93,7 +95,6 @@ def _frames(scene, integ, spp: int, repeat: int, clock) -> tuple[float, float, n
 
     first = time_query(lambda: frame(0), clock)
     best = min(time_query(lambda s=s: frame(s), clock) for s in range(1, 1 + max(1, repeat)))
-    dr.eval(img[0])
     return first, best, np.array(img[0], dtype=np.float32)
 
 

@@ -556,7 +556,7 @@ def test_fresh_draws_report_the_median_run():
     assert pick_run(times, fresh=True, best=min) == 0.11
 
 
-def test_bench_render_cli(capsys):
+def test_bench_render_cli(capsys, tmp_path):
     """``bench-render``: one row per variant, both accels render the same image (the
     agreement column), the switches restored; a bad switch or film size is an error."""
     from trbvh.drjit_kernels import traverse
@@ -574,6 +574,10 @@ def test_bench_render_cli(capsys):
     assert traverse.OPTS["cull"] == "plain"
     assert cli.main(["bench-render", "cornell-box", "--variant", "warp=9"]) == 2
     assert cli.main(["bench-render", "cornell-box", "--res", "0", "8"]) == 2
+    mesh = tmp_path / "tri.obj"  # a mesh alone: no camera or lights to render
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert cli.main(["bench-render", str(mesh)]) == 2
+    assert "needs a scene .xml" in capsys.readouterr().err
 
 
 def test_render_agreement_counts_pixels():
