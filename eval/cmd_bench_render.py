@@ -87,13 +87,16 @@ def _frames(scene, integ, spp: int, repeat: int, clock) -> tuple[float, float, n
 
     from .cmd_bench_trace import time_query
 
-    img = []
-
     def frame(seed: int):
-        img.append(mi.render(scene, integrator=integ, spp=spp, seed=seed))
-        return img[-1]
+        return mi.render(scene, integrator=integ, spp=spp, seed=seed)
 
-    first = time_query(lambda: frame(0), clock)
+    img = []  # the first frame's, kept for the agreement check
+
+    def first_frame():
+        img.append(frame(0))
+        return img[0]
+
+    first = time_query(first_frame, clock)
     best = min(time_query(lambda s=s: frame(s), clock) for s in range(1, 1 + max(1, repeat)))
     return first, best, np.array(img[0], dtype=np.float32)
 
@@ -114,10 +117,9 @@ def bench_scene(scene, params: dict, spp: int, repeat: int, variants: dict, cloc
     path = _frames(scene, mi.load_dict({"type": "path", **params}), spp, repeat, clock)
     base, rows = dict(traverse.OPTS), []
     try:
-        for name, opts in variants.items():
+        for name, opts in variants.items():  # each a whole OPTS (``parse_variant``)
             traverse.OPTS.update(opts)
             ours = _frames(scene, integ["trbvh"], spp, repeat, clock)
-            traverse.OPTS.update(base)
             rows.append({"variant": name, "ours": ours[:2], "embree": theirs[:2],
                          "path": path[:2], "agree": agreement(ours[2], theirs[2])})  # fmt: skip
     finally:
