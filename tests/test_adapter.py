@@ -620,3 +620,41 @@ def test_persistent_replay_in_a_compressed_loop(monkeypatch):
     dr.while_loop(state, lambda r, a, i: a & (i < 3), body, mode="evaluated", compress=True)
     assert len(widths) == 3 and widths[0] == (n, n)
     assert all(a == b for a, b in widths) and widths[2][0] < widths[1][0] < n
+
+
+_TAIL_PROBE = """
+import trbvh.drjit_kernels  # libLLVM first (drjit_kernels/_libllvm.py)
+import drjit as dr
+from drjit.llvm import UInt32, Bool
+
+def tail_writes(w):
+    tgt = dr.zeros(UInt32, w + 16)
+    dr.scatter(tgt, 1, dr.arange(UInt32, w))
+    return dr.count(dr.gather(UInt32, tgt, dr.arange(UInt32, 16) + w) != 0)[0]
+
+seen = [tail_writes(683)]
+def body(i, alive):
+    seen.append(tail_writes(683))
+    return i + 1, alive & (i < 1)
+state = (UInt32(0), dr.full(Bool, True, 1000))
+dr.while_loop(state, lambda i, a: a, body, mode="evaluated", compress=COMPRESS)
+print(*seen)
+"""
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_compressed_loop_tail_lanes(compress):
+    """Dr.Jit 1.5.0 (LLVM): a kernel launched from the body of an evaluated
+    ``dr.while_loop`` with ``compress=True`` runs its last, partial packet unmasked
+    (mitsuba-renderer/drjit#468, docs/platform-findings.md), which is why no compressed
+    wavefront path loop is offered. Run in a subprocess: the probe writes past an array.
+    Pins the platform: a Dr.Jit that fixes it fails here, and the finding should go."""
+    import subprocess
+    import sys
+
+    code = _TAIL_PROBE.replace("COMPRESS", str(compress))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    outside, *inside = (int(x) for x in out.stdout.split())
+    assert outside == 0
+    assert inside and all(x == (5 if compress else 0) for x in inside)
