@@ -18,7 +18,8 @@ kept (the machine is shared: ratios are what count). Ratios are their time / our
 in ``bench-trace`` (above 1: we are faster). The first frames of the two ``trbvh_path``
 renders see the same samples, so their images agree up to float noise in the hit points
 and ties between coplanar triangles (README, "Agreement with Mitsuba"): the share of
-pixels within ``1e-3 * max(1, |theirs|)`` shows that both did the same work. Builds are
+pixels within ``1e-3 * max(1, |theirs|)`` (``images.frac_within``, as in
+``compare``) shows that both did the same work. Builds are
 not timed here (``bench-build``). ``--variant k=v,...``: ``traverse.OPTS`` overrides,
 each timed as one more row of ours, on the same scene and machine state.
 """
@@ -31,8 +32,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-AGREE_TOL = 1e-3  # relative, per channel, as in README's agreement table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,12 +74,6 @@ def load_frames(paths: list[str], res: tuple[int, int]) -> list[tuple[str, objec
     return out
 
 
-def agreement(img: np.ndarray, ref: np.ndarray) -> float:
-    """Share of pixels whose every channel is within ``AGREE_TOL * max(1, |ref|)``."""
-    ok = np.abs(img - ref) <= AGREE_TOL * np.maximum(1.0, np.abs(ref))
-    return float(np.mean(np.all(ok, axis=-1)))
-
-
 def _frames(scene, integ, spp: int, repeat: int, clock) -> tuple[float, float, np.ndarray]:
     """(first frame s, best of ``repeat`` later frames s, the first frame's image)."""
     import mitsuba as mi
@@ -108,6 +101,7 @@ def bench_scene(scene, params: dict, spp: int, repeat: int, variants: dict, cloc
     from trbvh.drjit_kernels import traverse
 
     from .cmd_render import prepare_accel
+    from .images import frac_within
 
     prepare_accel(scene, "trbvh")
     prepare_accel(scene, "mitsuba")
@@ -121,7 +115,7 @@ def bench_scene(scene, params: dict, spp: int, repeat: int, variants: dict, cloc
             traverse.OPTS.update(opts)
             ours = _frames(scene, integ["trbvh"], spp, repeat, clock)
             rows.append({"variant": name, "ours": ours[:2], "embree": theirs[:2],
-                         "path": path[:2], "agree": agreement(ours[2], theirs[2])})  # fmt: skip
+                         "path": path[:2], "agree": frac_within(ours[2], theirs[2])})  # fmt: skip
     finally:
         traverse.OPTS.clear()
         traverse.OPTS.update(base)

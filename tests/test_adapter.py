@@ -581,7 +581,8 @@ def test_bench_render_cli(capsys, tmp_path):
 
 
 def test_render_agreement_counts_pixels():
-    from trbvh.eval.cmd_bench_render import agreement
+    """bench-render's agreement column is ``images.frac_within``, compare's measure."""
+    from trbvh.eval.images import frac_within as agreement
 
     ref = np.ones((2, 2, 3), dtype=np.float32)
     img = ref.copy()
