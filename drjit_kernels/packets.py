@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import drjit as dr
 
+from . import entry
 from . import traverse as tv
 from .layout import LEAF_BIT
 
@@ -170,19 +171,25 @@ def _tri_step(T, pk: _Packet, wd, st: list, res: list, live: list) -> None:
     st[:] = [dr.select(on, tc + 1, tc), te]
 
 
-def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True):
+def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True, lists: bool = False):
     """Closest (or any) hit of every ray, ``k`` rays per lane (while-while loop, as
     ``traverse._leaf_rounds``). Returns (T, (t, ref, u, v)) with one entry per input
     ray, as ``persistent.trace_persistent``; a ray whose direction signs differ from
-    its lane's first ray is left a miss here (``add_strays`` traces it)."""
+    its lane's first ray is left a miss here (``add_strays`` traces it). ``lists``: each
+    lane starts from its rays' group's entry list (``entry``) instead of the root."""
     T = tv._wide_types(wb, o)
-    wd = tv._WideData(T, wb, any_hit, packets=True)
+    par = entry.Params.of_opts()
+    wd = tv._WideData(T, wb, any_hit, packets=True, extra_slots=par.slots - 1 if lists else 0)
     pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
     m, zero = pk.m, dr.zeros(T.UInt32, pk.m)
     res0 = [[pk.t0[r], zero + NONE, dr.zeros(T.Float, m), dr.zeros(T.Float, m)]
             for r in range(k)]  # fmt: skip
-    start = dr.select(_any(pk.ok), zero, NONE)  # the root is wide node 0
-    state = (start, zero, tv.new_stack(T, wd, m), zero, zero,
+    start, sp, stack = dr.select(_any(pk.ok), zero, NONE), zero, tv.new_stack(T, wd, m)
+    if lists:  # the root is wide node 0, or the group's list
+        got = entry.entry_lists(wb, T, o, d, tmin, tmax, active, pk.n, par)
+        start, sp, stack = entry.start_state(T, got, par.group, m, _any(pk.ok), stack, wd.cull,
+                                             wd.stack_size, k)  # fmt: skip
+    state = (start, sp, stack, zero, zero,
              *[x for rr in res0 for x in rr])  # fmt: skip
 
     def unflat(flat) -> list:

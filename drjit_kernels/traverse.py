@@ -111,7 +111,10 @@ STACK_SIZE = 128
 # the stride of the leaders that a coherent batch's undecided rays take before they
 # are traced ("0": none, ``occluders._rest_refs``); occ_eager: "1" each level above the
 # lowest traces its undecided rays before the level below tests them, "0" they wait for
-# the final trace (``occluders.occluded_refs``).
+# the final trace (``occluders.occluded_refs``); entry: rays start from their group's
+# entry list (``entry``: the top of the tree walked once per group of consecutive rays)
+# in the per-ray and packet loops, "0" / "1" / "auto" (``entry.use_entry``), with
+# entry_group rays per group, entry_depth levels walked, entry_slots entries at most.
 OPTS = {
     "structure": "while_while",
     "sort_rays": "0",
@@ -141,6 +144,10 @@ OPTS = {
     "root_tops": "none",
     "top_box": "float",
     "cull": "plain",
+    "entry": "0",
+    "entry_group": "16",
+    "entry_depth": "4",
+    "entry_slots": "8",
 }
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
@@ -649,7 +656,12 @@ def query_loop(
     if any_hit and occluders:
         if stride := _late("occluders").use_occluders(bvh, d, counters, coherence):
             return "occluders", stride
-    if k := _late("packets").use_packets(bvh, d, any_hit, counters, coherence):
+    k = _late("packets").use_packets(bvh, d, any_hit, counters, coherence)
+    if _late("entry").use_entry(bvh, d, any_hit, counters, coherence):
+        if k and (group := _late("entry").Params.of_opts().group) % k:
+            raise ValueError(f"entry groups of {group} rays split packets of {k}")
+        return ("entry_packets", k) if k else ("entry", 1)
+    if k:
         return "packets", k
     if _late("persistent").use_persistent(bvh, d, any_hit, counters, coherence, trips):
         return "persistent", 1
@@ -724,6 +736,9 @@ def _occluded_refs(bvh, o, d, tmin, tmax, counters=False, active=True, occluders
     return (ref != NONE if hit_only else ref), nn, nt
 
 
+_PACKET_LOOPS = ("packets", "entry_packets")
+
+
 def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int, active,
                 hit_only: bool = False):  # fmt: skip
     """The answer of ``loop`` ("packets", "persistent" or "plain", ``query_loop``) on wide
@@ -742,7 +757,7 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
     of persistent lanes, else the ray count) and the thread count (their lane count)."""
     replays = _replays(o, d, tmin, tmax)
     # Not for the packet loop: its stray rays are scattered back by reference.
-    fold = hit_only and replays and loop != "packets"
+    fold = hit_only and replays and loop not in _PACKET_LOOPS
     if not replays:
         ans = _wide_answer(loop, wb, o, d, tmin, tmax, any_hit, counters, k, active)
     else:
@@ -753,7 +768,7 @@ def _wide_query(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, 
         first = out["hit"] if fold else out.get("ref")
         counts = tuple(out.get(f) for f in ("nodes", "tris", "iters"))
         ans = (first, *counts) if any_hit else Hit(**out)
-    if loop == "packets":  # its stray rays, compacted by a count read back: outside
+    if loop in _PACKET_LOOPS:  # its stray rays, compacted by a count read back: outside
         ans = _late("packets").add_strays(wb, o, d, tmin, tmax, any_hit, k, active, ans)
     if hit_only and not fold:
         ans = (ans[0] != NONE, *ans[1:])
@@ -899,8 +914,10 @@ def _counted(wb, rays: tuple, any_hit: bool, size: int, run: int, count, stride)
 def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool, k: int,
                  active, queue=None):  # fmt: skip
     """``_wide_query``'s answer, traced here (``queue``: ``_batch_key``'s)."""
-    if loop == "packets":
-        T, (t, ref, u, v) = _late("packets").trace_packets(wb, o, d, tmin, tmax, any_hit, k, active)
+    if loop in _PACKET_LOOPS:
+        T, (t, ref, u, v) = _late("packets").trace_packets(
+            wb, o, d, tmin, tmax, any_hit, k, active, lists=loop == "entry_packets"
+        )
         counts = None
     elif loop == "persistent":
         T, (t, ref, u, v) = _late("persistent").trace_persistent(
@@ -909,7 +926,7 @@ def _wide_answer(loop: str, wb, o, d, tmin, tmax, any_hit: bool, counters: bool,
         counts = None
     else:
         T, (_, _, _, _, _, t, ref, u, v, nn, nb, nt, ni) = _traverse_wide(
-            wb, o, d, tmin, tmax, any_hit, counters, active
+            wb, o, d, tmin, tmax, any_hit, counters, active, lists=loop == "entry"
         )
         counts = (nn, nb, nt, ni) if counters else None
     if any_hit:
@@ -1152,7 +1169,7 @@ class _WideData:
     parameters (``leaves_first``: see ``_node_step``)."""
 
     def __init__(self, T: _Types, wb, any_hit: bool = False, persistent: bool = False,
-                 packets: bool = False) -> None:  # fmt: skip
+                 packets: bool = False, extra_slots: int = 0) -> None:  # fmt: skip
         from .wide import COUNT_SHIFT
 
         # The root visit's words (``_root_visit``) under ``OPTS["root"] = "broadcast"``;
@@ -1164,7 +1181,8 @@ class _WideData:
         self.w = wb.width
         # Rounded up to a power of two: the size is part of the kernel, so an exact size
         # per tree would compile a new traversal kernel for almost every scene.
-        self.stack_size = max(16, 1 << wb.stack_bound.bit_length())
+        # ``extra_slots``: entries a ray starts with beyond the root's (``entry``).
+        self.stack_size = max(16, 1 << (wb.stack_bound + extra_slots).bit_length())
         if self.stack_size > MAX_WIDE_STACK:
             raise ValueError(
                 f"wide BVH needs a stack of {self.stack_size} > {MAX_WIDE_STACK} entries"
@@ -1581,18 +1599,28 @@ def _top_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool, on
     st[:] = [cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni]
 
 
-def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True):
+def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=True,
+                   lists: bool = False):  # fmt: skip
+    """The per-ray loop on wide ``wb``; ``lists``: each ray starts from its group's entry
+    list (``entry``) instead of the root."""
     T = _wide_types(wb, o)
-    wd = _WideData(T, wb, any_hit)
+    par = _late("entry").Params.of_opts()
+    extra = par.slots - 1 if lists else 0
+    wd = _WideData(T, wb, any_hit, extra_slots=extra)
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
     ok = _ray_ok(T, ray, d, t0, active)
     zero = dr.zeros(T.UInt32, n)  # per-lane zero (the dr.Local literal trap)
+    cur, sp, stack = dr.select(ok, zero, NONE), zero, new_stack(T, wd, n)  # the root: node 0
+    if lists:
+        ent = _late("entry")
+        got = ent.entry_lists(wb, T, o, d, tmin, tmax, active, n, par)
+        cur, sp, stack = ent.start_state(T, got, par.group, n, ok, stack, wd.cull, wd.stack_size)
     state = (
-        dr.select(ok, zero, NONE),  # cur: the root is wide node 0
-        zero,  # sp
-        new_stack(T, wd, n),
+        cur,
+        sp,
+        stack,
         zero,  # tri_cur
         zero,  # tri_end
         t0,  # t
