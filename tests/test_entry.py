@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from drjit.llvm import Bool, Float, UInt32, UInt64
-from test_traverse import random_rays, soup, uv_sphere
-from test_wide import _camera_rays, _opts, _persistent_case, _query
+from test_traverse import soup, uv_sphere
+from test_wide import _camera_rays, _opts, _persistent_case, _query, assert_same_answers, rule_case
 from trbvh.drjit_kernels import entry, traverse, wide
 from trbvh.drjit_kernels.build import build
 from trbvh.drjit_kernels.traverse import _Types
@@ -123,11 +123,7 @@ def test_lists_give_the_root_starts_hits(packets, params, monkeypatch):
             loop = traverse.query_loop(wb, [Float(case[:, 3])], False, False)[0]
             assert loop == ("entry" if packets == "0" else "entry_packets")
             got = [*_query(wb, case, active, False), _query(wb, case, active, True)]
-            (t0, p0, u0, v0, ok0, occ0), (t1, p1, u1, v1, ok1, occ1) = want, got
-            same = p0 == p1  # only exact ties (two triangles at one t) may differ
-            assert np.array_equal(t0, t1) and same.mean() > 0.99
-            assert np.array_equal(u0[same], u1[same]) and np.array_equal(v0[same], v1[same])
-            assert np.array_equal(ok0, ok1) and np.array_equal(occ0, occ1)
+            assert_same_answers(want, got)
 
 
 def test_lists_cut_node_visits(monkeypatch):
@@ -151,11 +147,7 @@ def test_lists_cut_node_visits(monkeypatch):
 
 
 def test_entry_rule(monkeypatch):
-    rng = np.random.default_rng(4)
-    wb = wide.collapse(build(*soup(rng, 50)), 4)
-    cam, rand = _camera_rays(4096), random_rays(rng, 4096)
-    d_cam = [Float(cam[:, 3 + k]) for k in range(3)]
-    d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
+    wb, d_cam, d_rand = rule_case()
     assert traverse.OPTS["entry"] == "0"  # measured, not kept (README lever table)
     assert not entry.use_entry(wb, d_cam, False, False)
     _opts(monkeypatch, entry="auto")

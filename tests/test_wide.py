@@ -917,6 +917,16 @@ def _camera_rays(n: int, coherent: bool = True) -> np.ndarray:
     return np.concatenate(cols, 1).astype(np.float32)
 
 
+def assert_same_answers(want: list, got: list) -> None:
+    """Two loops' (t, prim, u, v, valid, occluded) of the same rays agree; only exact
+    ties (two triangles at one t) may pick another triangle."""
+    (t0, p0, u0, v0, ok0, occ0), (t1, p1, u1, v1, ok1, occ1) = want, got
+    same = p0 == p1
+    assert np.array_equal(t0, t1) and same.mean() > 0.99
+    assert np.array_equal(u0[same], u1[same]) and np.array_equal(v0[same], v1[same])
+    assert np.array_equal(ok0, ok1) and np.array_equal(occ0, occ1)
+
+
 @pytest.mark.parametrize("q", [False, True], ids=["float", "8bit"])
 @pytest.mark.parametrize("k", [2, 3, 4])
 @pytest.mark.parametrize("n_rays", [1, 37, 3001])
@@ -942,23 +952,24 @@ def test_packets_match_the_per_ray_loop(k, n_rays, q, monkeypatch):
         _opts(monkeypatch, packets=str(k), quantised="1")
         assert packets.use_packets(wb, [Float(case[:, 3])], False, False) == k
         got = [*_query(wb, case, active, False), _query(wb, case, active, True)]
-        (t0, p0, u0, v0, ok0, occ0), (t1, p1, u1, v1, ok1, occ1) = want, got
-        same = p0 == p1  # only exact ties (two triangles at one t) may differ
-        assert np.array_equal(t0, t1) and same.mean() > 0.99
-        assert np.array_equal(u0[same], u1[same]) and np.array_equal(v0[same], v1[same])
-        assert np.array_equal(ok0, ok1) and np.array_equal(occ0, occ1)
-        hits.append(ok0.sum())
+        assert_same_answers(want, got)
+        hits.append(want[4].sum())
     assert min(hits) >= n_rays // 10  # both sets hit the soup
+
+
+def rule_case() -> tuple:
+    """A small wide tree and the directions of 4,096 camera-like and random rays, for
+    the loop rules' tests: (tree, camera directions, random directions)."""
+    rng = np.random.default_rng(4)
+    wb = wide.collapse(median_split_bvh(*soup(rng, 50)), 4)
+    cam, rand = _camera_rays(4096), random_rays(rng, 4096)
+    return wb, *([Float(r[:, 3 + k]) for k in range(3)] for r in (cam, rand))
 
 
 def test_packet_rule(monkeypatch):
     from trbvh.drjit_kernels import packets
 
-    rng = np.random.default_rng(4)
-    wb = wide.collapse(median_split_bvh(*soup(rng, 50)), 4)
-    cam, rand = _camera_rays(4096), random_rays(rng, 4096)
-    d_cam = [Float(cam[:, 3 + k]) for k in range(3)]
-    d_rand = [Float(rand[:, 3 + k]) for k in range(3)]
+    wb, d_cam, d_rand = rule_case()
     assert traverse.OPTS["packets"] == "auto"
     assert packets.use_packets(wb, d_cam, False, False) == 0  # small tree: per ray
     monkeypatch.setattr(packets, "MIN_NODES", 1)
