@@ -37,8 +37,8 @@ from typing import Any
 
 import drjit as dr
 
+from . import traverse as tv
 from .layout import LEAF_BIT
-from .traverse import _NETWORKS
 
 # ``traverse.OPTS``: "entry_group" rays per group (consecutive in the batch),
 # "entry_depth" levels the interval ray descends below the root at most, "entry_slots"
@@ -63,10 +63,8 @@ class Params:
 
     @staticmethod
     def of_opts() -> Params:
-        from .traverse import OPTS
-
-        return Params(int(OPTS["entry_group"]), int(OPTS["entry_depth"]),
-                      int(OPTS["entry_slots"]))  # fmt: skip
+        o = tv.OPTS
+        return Params(int(o["entry_group"]), int(o["entry_depth"]), int(o["entry_slots"]))
 
 
 @dataclass
@@ -77,22 +75,15 @@ class EntryLists:
     refs: Any
     dist: Any
     count: Any
-    slots: int
-
-
-def _read(t: type, x, idx, mask, n: int):
-    """Element ``idx`` of per-ray input ``x``, or ``x`` itself where it is one value."""
-    return dr.gather(t, x, idx, mask) if dr.width(x) == n and n > 1 else t(x)
 
 
 def _ray_bounds(T, o, d, tmin, tmax, active, i, inside, n: int) -> tuple[list, list]:
     """Ray ``i``'s terms of the group bounds: (lo terms: o, 1/d, tmin; hi terms: o,
     1/d, tmax, bad, valid), neutral (+-inf, 0) where the ray is not valid."""
-    oj = [_read(T.Float, o[k], i, inside, n) for k in range(3)]
-    dj = [_read(T.Float, d[k], i, inside, n) for k in range(3)]
-    t0, t1 = _read(T.Float, tmin, i, inside, n), _read(T.Float, tmax, i, inside, n)
-    ok = inside & _read(T.Bool, active, i, inside, n) & (t0 <= t1) & dr.isfinite(t0)
-    ok &= dr.isfinite(oj[0] + oj[1] + oj[2] + dj[0] + dj[1] + dj[2])
+    oj = [tv.ray_input(T.Float, o[k], i, inside, n) for k in range(3)]
+    dj = [tv.ray_input(T.Float, d[k], i, inside, n) for k in range(3)]
+    t0, t1 = (tv.ray_input(T.Float, x, i, inside, n) for x in (tmin, tmax))
+    ok = inside & tv.ray_valid(T, oj, dj, t0, t1, tv.ray_input(T.Bool, active, i, inside, n))
     inv = [1.0 / dj[k] for k in range(3)]
     bad = ok & (dr.abs(inv[0]) >= _BIG_INV)
     for k in (1, 2):
@@ -187,13 +178,14 @@ def entry_lists(wb, T, o, d, tmin, tmax, active, n: int, par: Params) -> EntryLi
     entries with those still pending) and drops the children the interval misses."""
     mag = max(abs(x) for x in (*wb.bounds_lo, *wb.bounds_hi))
     lo, hi = group_bounds(T, o, d, tmin, tmax, active, n, par.group)
-    return _walk(wb, T, _Frustum(lo, hi, mag), par.depth, par.slots)
+    return _walk(wb, T, _Frustum(lo, hi, mag), par)
 
 
-def _walk(wb, T, fr: _Frustum, depth: int, slots: int) -> EntryLists:
+def _walk(wb, T, fr: _Frustum, par: Params) -> EntryLists:
     """The depth-first walk of ``entry_lists`` for the groups of ``fr``, from the root."""
     from .wide import EMPTY
 
+    depth, slots = par.depth, par.slots
     m = dr.width(fr.usable)
     w = wb.width
     stack_n = 1 + (w - 1) * depth
@@ -219,7 +211,7 @@ def _walk(wb, T, fr: _Frustum, depth: int, slots: int) -> EntryLists:
         hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
         keys = [dr.select(h, dr.maximum(tn, fr.tlo), dr.inf)
                 for h, tn in zip(hits, tns, strict=True)]  # fmt: skip
-        for a, b in _NETWORKS[w]:  # nearest first, misses last
+        for a, b in tv._NETWORKS[w]:  # nearest first, misses last
             s = keys[b] < keys[a]
             keys[a], keys[b] = dr.select(s, keys[b], keys[a]), dr.select(s, keys[a], keys[b])
             kids[a], kids[b] = dr.select(s, kids[b], kids[a]), dr.select(s, kids[a], kids[b])
@@ -246,34 +238,38 @@ def _walk(wb, T, fr: _Frustum, depth: int, slots: int) -> EntryLists:
     )  # fmt: skip
     count = out[1]
     dr.eval(refs, dist, count)
-    return EntryLists(refs, dist, count, slots)
+    return EntryLists(refs, dist, count)
 
 
-def start_state(T, lists: EntryLists, group: int, m: int, ok, stack, cull: bool, size: int,
-                k: int = 1):  # fmt: skip
-    """A ray's first node and its stack from its group's list: (cur, sp, stack):
-    ``cur`` the nearest entry (NONE where not ``ok``), the others pushed far to near so
-    they pop nearest first; ``cull``: ``stack`` is (Local of UInt64 entries, cur's
-    distance) as in ``traverse.new_stack``; ``size``: the stack's power-of-two size;
-    ``m`` lanes of ``k`` consecutive rays each (``packets``)."""
-    from .traverse import NONE, _entry, _slot
+def extra_slots(lists: bool) -> int:
+    """Stack entries a ray may hold beyond a root start's (``traverse._WideData``): its
+    list less the entry it starts at, where it starts from a list."""
+    return Params.of_opts().slots - 1 if lists else 0
 
-    slots = lists.slots
-    g = dr.arange(T.UInt32, m) * k // group
+
+def start(wb, T, wd, rays: tuple, n: int, ok, stack, k: int = 1) -> tuple:
+    """(cur, sp, stack) of the ``ceil(n / k)`` lanes of a loop (``k`` consecutive rays
+    each: ``packets``) on ``wd`` (a ``traverse._WideData``), started from the entry
+    lists of ``rays`` (o, d, tmin, tmax, active, ``n`` of them): ``cur`` the nearest
+    entry (NONE where not ``ok``), the others pushed far to near so they pop nearest
+    first, with their distances where ``wd.cull`` (``stack`` as ``traverse.new_stack``)."""
+    par = Params.of_opts()  # groups hold whole lanes (checked by ``traverse.query_loop``)
+    lists = entry_lists(wb, T, *rays, n, par)
+    m = (n + k - 1) // k
+    g = dr.arange(T.UInt32, m) * k // par.group
     cnt = dr.gather(T.UInt32, lists.count, g, ok)
-    base = g * slots
-    cur = dr.select(ok, dr.gather(T.UInt32, lists.refs, base, ok), NONE)
-    local = stack[0] if cull else stack
-    for j in range(1, slots):
+    base = g * par.slots
+    cur = dr.select(ok, dr.gather(T.UInt32, lists.refs, base, ok), tv.NONE)
+    local = stack[0] if wd.cull else stack
+    for j in range(1, par.slots):
         has = ok & (cnt > j)
         ref = dr.gather(T.UInt32, lists.refs, base + j, has)
-        if cull:
-            ref = _entry(T, ref, dr.gather(T.Float, lists.dist, base + j, has))
-        local.write(ref, _slot(cnt - 1 - j, size), has)
+        if wd.cull:
+            ref = tv._entry(T, ref, dr.gather(T.Float, lists.dist, base + j, has))
+        local.write(ref, tv._slot(cnt - 1 - j, wd.stack_size), has)
     sp = dr.select(ok, cnt - 1, 0)
-    if cull:
-        curd = dr.gather(T.Float, lists.dist, base, ok)
-        return cur, sp, (local, curd)
+    if wd.cull:
+        return cur, sp, (local, dr.gather(T.Float, lists.dist, base, ok))
     return cur, sp, local
 
 
@@ -289,10 +285,8 @@ def use_entry(wb, d, any_hit: bool, counters: bool, coherence=None) -> bool:
     (museum-composite's camera rays, any hit, plain loop: 4.1 -> 47.3 ms under "1",
     README lever table). Never inside symbolic loops: the lists
     are a kernel of their own, over groups of the batch's consecutive rays."""
-    from . import traverse as tv
-
     mode = tv.OPTS["entry"]
-    if mode == "0" or dr.flag(dr.JitFlag.SymbolicScope) or not hasattr(wb, "width"):
+    if mode == "0" or dr.flag(dr.JitFlag.SymbolicScope):
         return False
     if mode == "1":
         return True

@@ -78,9 +78,10 @@ class _Packet:
         for r in range(k):
             idx = lane * k + r
             inside = idx < n
-            g = [_read(T.Float, x, idx, inside, n) for x in self.full]
+            g = [tv.ray_input(T.Float, x, idx, inside, n) for x in self.full]
             ray = tv._Ray(T, g[0:3], g[3:6], g[6], adaptive=adaptive)
-            ok = tv._ray_ok(T, ray, g[3:6], g[7], _read(T.Bool, self.act, idx, inside, n) & inside)
+            act = tv.ray_input(T.Bool, self.act, idx, inside, n)
+            ok = tv._ray_ok(T, ray, g[3:6], g[7], act & inside)
             if r:  # a ray whose direction signs differ from ray 0's is traced on its own
                 same = _all([a == b for a, b in zip(ray.neg, self.rays[0].neg, strict=True)])
                 self.strays.append(inside & ~same)
@@ -95,11 +96,6 @@ class _Packet:
         if not any_hit:
             return self.ok
         return [ok & (ref == NONE) for ok, ref in zip(self.ok, refs, strict=True)]
-
-
-def _read(t: type, x, idx, mask, n: int):
-    """Element ``idx`` of per-ray input ``x``, or ``x`` itself where it is one value."""
-    return dr.gather(t, x, idx, mask) if dr.width(x) == n and n > 1 else x
 
 
 def _all(masks: list):
@@ -178,17 +174,15 @@ def trace_packets(wb, o, d, tmin, tmax, any_hit: bool, k: int, active=True, list
     its lane's first ray is left a miss here (``add_strays`` traces it). ``lists``: each
     lane starts from its rays' group's entry list (``entry``) instead of the root."""
     T = tv._wide_types(wb, o)
-    par = entry.Params.of_opts()
-    wd = tv._WideData(T, wb, any_hit, packets=True, extra_slots=par.slots - 1 if lists else 0)
+    wd = tv._WideData(T, wb, any_hit, packets=True, extra_slots=entry.extra_slots(lists))
     pk = _Packet(T, wb, o, d, tmin, tmax, k, active)
     m, zero = pk.m, dr.zeros(T.UInt32, pk.m)
     res0 = [[pk.t0[r], zero + NONE, dr.zeros(T.Float, m), dr.zeros(T.Float, m)]
             for r in range(k)]  # fmt: skip
     start, sp, stack = dr.select(_any(pk.ok), zero, NONE), zero, tv.new_stack(T, wd, m)
     if lists:  # the root is wide node 0, or the group's list
-        got = entry.entry_lists(wb, T, o, d, tmin, tmax, active, pk.n, par)
-        start, sp, stack = entry.start_state(T, got, par.group, m, _any(pk.ok), stack, wd.cull,
-                                             wd.stack_size, k)  # fmt: skip
+        rays = (o, d, tmin, tmax, active)
+        start, sp, stack = entry.start(wb, T, wd, rays, pk.n, _any(pk.ok), stack, k)
     state = (start, sp, stack, zero, zero,
              *[x for rr in res0 for x in rr])  # fmt: skip
 

@@ -383,9 +383,20 @@ def adaptive_scaling(bvh) -> bool:
 
 
 def _ray_ok(T: _Types, ray: _Ray, d, t0, active):
+    """``ray_valid`` of ``ray`` (direction ``d``, tmax ``t0``)."""
+    return ray_valid(T, ray.o, d, ray.tmin, t0, active)
+
+
+def ray_valid(T: _Types, o, d, tmin, tmax, active):
     """Rays that can be traced: finite origin/direction/tmin, tmin <= tmax, tmax not NaN."""
-    ok = T.Bool(active) & (ray.tmin <= t0) & dr.isfinite(ray.tmin) & ~dr.isnan(t0)
-    return ok & dr.isfinite(ray.o[0] + ray.o[1] + ray.o[2] + d[0] + d[1] + d[2])
+    ok = T.Bool(active) & (tmin <= tmax) & dr.isfinite(tmin) & ~dr.isnan(tmax)
+    return ok & dr.isfinite(o[0] + o[1] + o[2] + d[0] + d[1] + d[2])
+
+
+def ray_input(t: type, x, idx, mask, n: int):
+    """Element ``idx`` of per-ray input ``x`` (of ``n`` rays) as a ``t``, or ``x`` itself
+    where it is one value (a broadcast tmin, a Python ``True``)."""
+    return dr.gather(t, x, idx, mask) if dr.width(x) == n and n > 1 else t(x)
 
 
 def _unhit(mask, ref, any_hit: bool):
@@ -1604,9 +1615,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     """The per-ray loop on wide ``wb``; ``lists``: each ray starts from its group's entry
     list (``entry``) instead of the root."""
     T = _wide_types(wb, o)
-    par = _late("entry").Params.of_opts()
-    extra = par.slots - 1 if lists else 0
-    wd = _WideData(T, wb, any_hit, extra_slots=extra)
+    wd = _WideData(T, wb, any_hit, extra_slots=_late("entry").extra_slots(lists))
     n = dr.width((o, d, tmin, tmax))
     ray = _Ray(T, o, d, tmin, adaptive=adaptive_scaling(wb))
     t0 = T.Float(tmax) + dr.zeros(T.Float, n)
@@ -1614,9 +1623,7 @@ def _traverse_wide(wb, o, d, tmin, tmax, any_hit: bool, counters: bool, active=T
     zero = dr.zeros(T.UInt32, n)  # per-lane zero (the dr.Local literal trap)
     cur, sp, stack = dr.select(ok, zero, NONE), zero, new_stack(T, wd, n)  # the root: node 0
     if lists:
-        ent = _late("entry")
-        got = ent.entry_lists(wb, T, o, d, tmin, tmax, active, n, par)
-        cur, sp, stack = ent.start_state(T, got, par.group, n, ok, stack, wd.cull, wd.stack_size)
+        cur, sp, stack = _late("entry").start(wb, T, wd, (o, d, tmin, tmax, active), n, ok, stack)
     state = (
         cur,
         sp,
