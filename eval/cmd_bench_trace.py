@@ -110,6 +110,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "when the host runs someone else on its cores, is left out)",
     )
     p.add_argument("--json", action="store_true", help="print JSON rows instead of Markdown")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        help="also write the ratios as a bar chart (PNG) with the 0.5x target and 1.0x stretch",
+    )
     p.set_defaults(func=run)
 
 
@@ -453,6 +459,14 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def write_plot(rows: list[dict], path: Path, title: str) -> None:
+    """``report.plot_ratios`` of ``rows`` to ``path`` (its folder made if missing)."""
+    from .report import plot_ratios
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(plot_ratios(rows, title))
+
+
 def run(args: argparse.Namespace) -> int:
     import drjit as dr
 
@@ -474,15 +488,18 @@ def run(args: argparse.Namespace) -> int:
                         clock=args.clock)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
+    footer = (
+        f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
+        f"split: {args.split}, Mitsuba coherent: {args.coherent}, clock: {args.clock}"
+    )
+    if args.plot is not None:
+        write_plot(rows, args.plot, f"bench-trace, {args.clock} clock; {machine.describe()}")
     if args.json:
         print(json.dumps(rows))
     else:
         print(table(rows))
         fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
-        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
-              f"split: {args.split}, Mitsuba coherent: {args.coherent}, clock: {args.clock}"
-              f"{fresh}; "
-              f"{machine.describe()}")  # fmt: skip
+        print(f"{footer}{fresh}; {machine.describe()}")
         if width:
             print()
             print(bound_table(rows))

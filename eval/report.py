@@ -348,6 +348,37 @@ def plot_throughput(entry: dict) -> bytes | None:
     return _png(fig)
 
 
+def plot_ratios(rows: list[dict], title: str, target: float = 0.5, stretch: float = 1.0) -> bytes:
+    """``bench-trace``'s rows as a bar chart of our rays/s over Mitsuba's (closest and any
+    hit, one pair of bars per scene and ray set), on a log axis so that 0.5x and 2x sit
+    the same distance from parity, with the issue's ``target`` and ``stretch`` lines."""
+    if not rows:
+        raise ValueError("plot_ratios needs at least one bench-trace row")
+    plt = _plt()
+    labels = [f"{r['scene']} / {r['set']}" for r in rows]
+    y = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(6.4, 0.32 * len(rows) + 1.4))
+    for k, (key, name) in enumerate((("ratio_c", "closest hit"), ("ratio_a", "any hit"))):
+        vals = [r[key] for r in rows]
+        ax.barh(y + (k - 0.5) * 0.38, vals, height=0.36, label=name)
+    ax.set_xscale("log")
+    ax.axvline(target, color="k", ls="--", lw=1, label=f"target {target:g}x")
+    ax.axvline(stretch, color="k", ls=":", lw=1, label=f"stretch {stretch:g}x")
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.invert_yaxis()  # the table's order, top to bottom
+    lo = min(min(r["ratio_c"], r["ratio_a"]) for r in rows)
+    hi = max(max(r["ratio_c"], r["ratio_a"]) for r in rows)
+    ax.set_xlim(min(0.1, lo / 1.3), max(2.0, hi * 1.3))
+    ticks = [t for t in (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 4.0) if ax.get_xlim()[0] <= t]
+    ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+    _no_minor_labels(ax)
+    ax.set_xlabel("our rays/s / Mitsuba's (Embree), same rays, same process")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, axis="x", which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    return _png(fig)
+
+
 def plot_corpus_error_time(results: dict) -> bytes | None:
     """All scenes on one log-log plot: time normalised by Mitsuba's at spp 1, per accel."""
     scenes = [e for e in results["scenes"] if e.get("renders")]

@@ -424,6 +424,28 @@ def test_bench_trace_cli_rows(capsys):
     assert row["mi_c_coherent"] is False and "mrays_mi_c_coh1" not in row
 
 
+def test_bench_trace_plot(tmp_path, capsys):
+    """``--plot`` writes the ratios as a PNG chart beside the table; the chart grows with
+    the rows, and no rows is an error, not an empty picture."""
+    import matplotlib.image as mpimg
+    from trbvh.eval.report import plot_ratios
+
+    out = tmp_path / "sub" / "ratios.png"
+    args = ["bench-trace", "cornell-box", "--rays", "500", "--repeat", "1", "--sets", "random"]
+    assert cli.main([*args, "--plot", str(out)]) == 0
+    assert "| cornell-box |" in capsys.readouterr().out  # the table is still printed
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    row = {"scene": "s", "set": "primary", "ratio_c": 0.3, "ratio_a": 1.4}
+    heights = []
+    for n in (3, 12):
+        path = tmp_path / f"{n}.png"
+        path.write_bytes(plot_ratios([row] * n, "title"))
+        heights.append(mpimg.imread(path).shape[0])
+    assert heights[1] > heights[0]
+    with pytest.raises(ValueError, match="at least one"):
+        plot_ratios([], "title")
+
+
 def test_bench_trace_split_traces_the_pre_split_tree(capsys):
     from trbvh.eval import cmd_bench_trace as bt
 
