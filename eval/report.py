@@ -369,7 +369,7 @@ def plot_ratios(rows: list[dict], title: str, target: float = 0.5, stretch: floa
     lo = min(min(r["ratio_c"], r["ratio_a"]) for r in rows)
     hi = max(max(r["ratio_c"], r["ratio_a"]) for r in rows)
     ax.set_xlim(min(0.1, lo / 1.3), max(2.0, hi * 1.3))
-    ticks = [t for t in (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 4.0) if ax.get_xlim()[0] <= t]
+    ticks = [t for t in (0.1, 0.2, 0.5, 1.0, 2.0, 4.0) if ax.get_xlim()[0] <= t]
     ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
     _no_minor_labels(ax)
     ax.set_xlabel("our rays/s / Mitsuba's (Embree), same rays, same process")
