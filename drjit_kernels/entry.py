@@ -20,7 +20,7 @@ lower bound of every ray's, so the closest-hit loop's culling of entries beyond 
 reciprocal directions are not finite, starts at the root: its list is the root alone.
 
 What it measured (camera rays, closest hit, 1M rays, kernel times, the per-ray and packet
-loops; README lever table): the lists cut wide-node visits per ray by 50-85% (conference
+loops; docs/levers.md): the lists cut wide-node visits per ray by 50-85% (conference
 12.2 -> 3.0, kitchen 9.6 -> 3.4, museum-composite 3.8 -> 2.0), yet the traversal kernel
 got only 0-30% faster, and the lists' own kernel (one lane per group: 16 rays' bounds,
 then the walk) costs about what it saves: conference ~0.9x the time, kitchen level,
@@ -283,7 +283,7 @@ def use_entry(wb, d, any_hit: bool, counters: bool, coherence=None) -> bool:
     in trees of at least ``MIN_NODES`` wide nodes, without counters. Not any hit: its
     loops test leaf children first, and a list holds its leaves in distance order
     (museum-composite's camera rays, any hit, plain loop: 4.1 -> 47.3 ms under "1",
-    README lever table). Never inside symbolic loops: the lists
+    docs/levers.md). Never inside symbolic loops: the lists
     are a kernel of their own, over groups of the batch's consecutive rays."""
     mode = tv.OPTS["entry"]
     if mode == "0" or dr.flag(dr.JitFlag.SymbolicScope):

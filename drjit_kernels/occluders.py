@@ -59,7 +59,7 @@ import numpy as np
 from . import traverse as tv
 
 NONE = tv.NONE
-# Leader stride under "auto", for coherent packets or not (README lever table): camera
+# Leader stride under "auto", for coherent packets or not (docs/levers.md): camera
 # rays lean on their neighbours' occluders (kitchen: 37 ms at 8, 50 at 32), rays from
 # all over on the popular ones, for which sparser leaders suffice.
 STRIDE = {True: 8, False: 32}
@@ -300,8 +300,8 @@ def _level(T, wb, rays: tuple, lref, stride: int, popular: Popular | None = None
     Why the popular ones can be left out: on the top level of camera rays (leaders 8
     pixels apart) the rays the neighbours leave undecided pass by silhouettes, and the
     popular ones decided 0.2% (conference) and 1.7% (kitchen) of the followers, while
-    every packet holding one such ray ran all ``POPULAR`` tests (one-off count; README
-    lever table for the times)."""
+    every packet holding one such ray ran all ``POPULAR`` tests (one-off count;
+    docs/levers.md for the times)."""
     pop = (popular or _popular(T, wb, lref)) if popular_tests else None
     ends = [int(x) for x in tv.OPTS["occ_phases"].split(":")] if phased else [POPULAR]
     ref, ok = _first_tests(T, wb, rays, lref, stride, pop, ends[0])

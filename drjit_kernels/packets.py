@@ -29,7 +29,7 @@ from . import traverse as tv
 from .layout import LEAF_BIT
 
 NONE = tv.NONE
-K_DEFAULT = 2  # rays per lane under "auto" (README lever table: 2 beat 4 and 8)
+K_DEFAULT = 2  # rays per lane under "auto" (docs/levers.md: 2 beat 4 and 8)
 # Small trees have short paths, where a packet's extra box and triangle tests cost more
 # than its shared fetches save (Cornell box camera rays: 0.93 -> 0.74x Embree at k = 2).
 MIN_NODES = 4096
@@ -43,7 +43,7 @@ def use_packets(
     ``traverse.OPTS["packets"]``: "0" never, "K" always with K rays per lane, "auto":
     ``K_DEFAULT`` for closest-hit queries on coherent rays (``traverse.packet_coherence``
     >= ``traverse.COHERENT``: camera rays in scanline or tile order) in trees of at least
-    ``MIN_NODES`` wide nodes. Measured (README lever table): camera rays, closest hit,
+    ``MIN_NODES`` wide nodes. Measured (docs/levers.md): camera rays, closest hit,
     conference and kitchen 1.1-1.35x the per-ray loop, museum-composite level; any hit
     0.6-1.0x (a packet waits for its last ray's occluder), incoherent rays 0.7-0.8x.
     Never inside symbolic loops (an integrator traces one ray per lane) nor with

@@ -47,7 +47,7 @@ def use_persistent(
     ``traverse.OPTS["persistent"]``: "0" never, "1" always, "auto" for queries on
     incoherent rays (``traverse.packet_coherence`` < ``traverse.COHERENT``) in trees of
     at least ``MIN_NODES`` wide nodes. Measured against the plain loop on the same rays
-    (README lever table), with one combined step per trip and swaps every
+    (docs/levers.md), with one combined step per trip and swaps every
     ``traverse.OPTS["swap_every"]`` trips: closest hit on diffuse and random rays
     1.0-1.5x on conference, kitchen, museum-composite; any hit 1.15-1.5x on conference
     and museum-composite, kitchen 0.9-1.1x; camera rays 0.7x (their packets are already
@@ -57,7 +57,7 @@ def use_persistent(
     shares it). ``trips``: returns ``trip_sample``'s (trips a ray, SIMD efficiency) of the
     batch; where given, a query on incoherent rays in a large tree takes persistent lanes
     only where ``pays_off`` says so (closest hit since 198e8da, any hit since abcd8b9:
-    one fit serves both, README lever table)."""
+    one fit serves both, docs/levers.md)."""
     mode = tv.OPTS["persistent"]
     if mode == "0" or counters or isinstance(bvh, tv.Bvh) or dr.flag(dr.JitFlag.SymbolicScope):
         return False
@@ -85,7 +85,7 @@ def pays_off(trips: float, efficiency: float) -> bool:
 
     The plain loop's packet runs as long as its slowest ray, ``trips / efficiency`` trips;
     a persistent lane pays about ``TRIP_SLOPE`` of a trip per trip of its ray plus a
-    swap, ``SWAP_TRIPS`` trips a ray. Fitted to six rows of in-process A/Bs (README,
+    swap, ``SWAP_TRIPS`` trips a ray. Fitted to six rows of in-process A/Bs (docs/levers.md,
     ``persistent=0`` against the default, CPU clock): plain / persistent time 0.83 on
     kitchen's random rays (10 trips at 0.47), 1.08 on its diffuse rays (18.7 at 0.51),
     1.2-2.5 on conference's and museum-composite's (10-26 trips at 0.26-0.37); the
@@ -132,7 +132,7 @@ def queue_chunk(n: int) -> int:
     counter is one cache line that both threads' packets increment (a locked add), and
     claimed ray by ray it took 8% of kitchen's diffuse closest-hit kernel in a CPU-time
     profile (perf: the samples after the ``lock xadd``); 16 at a time, closest hit on
-    incoherent rays ran 5-10% faster (README lever table). The cost is a tail: when the
+    incoherent rays ran 5-10% faster (docs/levers.md). The cost is a tail: when the
     queue runs dry, a lane still holds up to ``chunk - 1`` rays of its own, so a batch
     keeps at least ``CHUNKS_PER_LANE`` chunks per active lane (16 per thread)."""
     chunk = int(tv.OPTS["chunk"])
@@ -233,7 +233,7 @@ def trace_persistent(wb, o, d, tmin, tmax, any_hit: bool, active=True, queue=Non
         done = ~tv._alive(cur, tc, te, ref, any_hit)
         # Finished lanes swap every ``period``-th trip only: the swap's branch then runs
         # once per ``period`` trips instead of nearly every trip (some lane of 16 finishes
-        # in most), for at most ``period - 1`` idle trips per ray (README lever table:
+        # in most), for at most ``period - 1`` idle trips per ray (docs/levers.md:
         # 4 while lanes claimed rays one by one, 2 since they claim chunks).
         if period > 1:
             done = done & ((trip & (period - 1)) == 0)

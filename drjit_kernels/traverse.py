@@ -51,7 +51,7 @@ against their occluders, and only the undecided traced), where a cost model expe
 to pay. Evaluated calls replay a ``dr.freeze`` recording of their loop instead of
 tracing it in Python again (``_wide_query``). Calls inside symbolic loops (Mitsuba
 integrators) use the plain loop.
-``OPTS`` holds the lever switches the benchmark compares (README lever table).
+``OPTS`` holds the lever switches the benchmark compares (docs/levers.md).
 Counters: ``nodes`` = node fetches, ``boxes`` = child boxes tested (2 per binary node,
 non-empty slots of a wide one), ``tris`` = triangle tests, ``iters`` = loop trips of the
 ray (all loops together).
@@ -82,7 +82,7 @@ STACK_SIZE = 128
 # (leaf children first, then nearest) or "near" (nearest first); planes: "octant"
 # (gather each axis's near/far plane by the ray's direction sign) or "select" (gather
 # all six planes, then select); leaves: leaves per while-while round, "1" or "2"
-# (postponed leaf tests, Aila & Laine 2009; README lever table: not kept); root:
+# (postponed leaf tests, Aila & Laine 2009; docs/levers.md: not kept); root:
 # "broadcast" (the root's words read once per tree, ``_root_visit``) or "gather" (the
 # root visited like any node); level1: "select" (the root's inner children's words read
 # once per tree, picked per lane by selects, ``_level1_visit``) or "gather"; packets:
@@ -1204,7 +1204,7 @@ class _WideData:
         # "1" (the default): every loop reads the 8-bit nodes where the tree has them;
         # "auto": persistent lanes only. With the box test in the ray's frame (and in
         # the packet loop, decoded once per lane) they won on every ray set measured,
-        # kitchen's random rays level (README lever table).
+        # kitchen's random rays level (docs/levers.md).
         use_q = wb.node_q is not None and reads_8bit(persistent)
         self.nq = T.UInt64(wb.node_q) if use_q else None
         self.count_shift = COUNT_SHIFT
@@ -1215,7 +1215,7 @@ class _WideData:
         # lane skips a node that a later hit has put out of reach (``_culled``). Under
         # ``OPTS["cull"] = "plain"`` (the default) in the plain loop only: in persistent
         # lanes and packets the wider stack and the extra selects cost more than the
-        # skipped visits save (README lever table).
+        # skipped visits save (docs/levers.md).
         mode = OPTS["cull"]
         loop = "persistent" if persistent else "packets" if packets else "plain"
         culls = mode == "1" or (mode == "plain" and loop == "plain")
@@ -1381,7 +1381,7 @@ def _push(wd: _WideData, stack, kids, sp, nhit, inner):
     and many visits push nothing (one hit child, or a leaf reached). Kernel-history
     sums, two processes: camera rays closest hit kitchen 67.5 -> 59.7 and 70.1 -> 62.3
     ms, museum-composite 62.1 -> 58.2; museum-composite camera any hit 5.9 -> 5.4;
-    incoherent rays level (README lever table)."""
+    incoherent rays level (docs/levers.md)."""
 
     def write(stack):
         for j in range(1, wd.w):
@@ -1535,7 +1535,7 @@ def _combined_step(T, wd, ray, st: list, counters: bool) -> None:
     grouped differently: a trip's triangle and node addresses now both come from the
     trip before, so the core overlaps their cache misses, where node-first made the
     triangle loads wait for the node visit's tests and sort (persistent lanes, diffuse
-    and random rays: closest hit 1.0-1.15x, README lever table)."""
+    and random rays: closest hit 1.0-1.15x, docs/levers.md)."""
     cur, sp, stack, tc, te, t, ref, u, v, nn, nb, nt, ni = st
     tri_first = OPTS["step_order"] == "tri"
     if tri_first:
@@ -1563,7 +1563,7 @@ def _root_visit(T: _Types, wd: _WideData, ray: _Ray, st: list, counters: bool) -
     (``trbvh bench-levers SCENE "" root=gather --sets primary --repeat 11 --clock
     kernels``): museum-composite (one node and 0.9 triangles a ray) 6.7 -> 5.1 ms, the
     Cornell box 8.8 -> 8.1; incoherent rays and the rays of shared occluders level
-    (README lever table). The switch's first form gathered the words at a literal
+    (docs/levers.md). The switch's first form gathered the words at a literal
     address, which Dr.Jit turns into broadcasts only outside a ``dr.freeze`` recording:
     replayed, it changed nothing, and it was off by default."""
     _top_visit(T, wd, ray, st, counters, st[0] == 0, lambda cur: wd.root, "trbvh_root",

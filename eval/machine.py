@@ -1,8 +1,8 @@
 """The machine a benchmark or an evaluation ran on: the footer of the benchmark tables
 and the ``machine`` record of ``trbvh eval``'s results.json.
 
-Ratios against Embree depend on the CPU as much as on our code (the same commit, README
-traversal section: Intel Xeon VM against AMD EPYC VM), so every table says which CPU
+Ratios against Embree depend on the CPU as much as on our code (the same commit,
+docs/traversal-history.md: Intel Xeon VM against AMD EPYC VM), so every table says which CPU
 produced it.
 """
 

@@ -32,8 +32,8 @@ from .triangles import SceneTriangles, scene_triangles
 
 # The traversal the benchmark (``trbvh bench-trace``, issue 4) found fastest: binary BVHs
 # are collapsed to this width (0: trace the binary BVH), with 8-bit quantised nodes beside
-# the float boxes, which the loops read (``traverse.OPTS["quantised"]``, README lever
-# table); the float boxes stay for the switch's other settings and for statistics.
+# the float boxes, which the loops read (``traverse.OPTS["quantised"]``,
+# docs/levers.md); the float boxes stay for the switch's other settings and for statistics.
 DEFAULT_WIDTH = 4
 DEFAULT_QUANTISED = True
 

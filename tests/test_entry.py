@@ -148,7 +148,7 @@ def test_lists_cut_node_visits(monkeypatch):
 
 def test_entry_rule(monkeypatch):
     wb, d_cam, d_rand = rule_case()
-    assert traverse.OPTS["entry"] == "0"  # measured, not kept (README lever table)
+    assert traverse.OPTS["entry"] == "0"  # measured, not kept (docs/levers.md)
     assert not entry.use_entry(wb, d_cam, False, False)
     _opts(monkeypatch, entry="auto")
     assert not entry.use_entry(wb, d_cam, False, False)  # small tree
