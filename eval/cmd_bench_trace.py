@@ -488,10 +488,6 @@ def run(args: argparse.Namespace) -> int:
                         clock=args.clock)  # fmt: skip
     if width:
         add_bounds(rows, gather_ns(args.repeat), width)
-    footer = (
-        f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
-        f"split: {args.split}, Mitsuba coherent: {args.coherent}, clock: {args.clock}"
-    )
     if args.plot is not None:
         write_plot(rows, args.plot, f"bench-trace, {args.clock} clock; {machine.describe()}")
     if args.json:
@@ -499,7 +495,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(table(rows))
         fresh = "; a new draw of rays every timed run, median run" if args.fresh else ""
-        print(f"{footer}{fresh}; {machine.describe()}")
+        print(f"threads: {dr.thread_count()}, rays per set: {args.rays:,}, width: {width}, "
+              f"split: {args.split}, Mitsuba coherent: {args.coherent}, clock: {args.clock}"
+              f"{fresh}; {machine.describe()}")  # fmt: skip
         if width:
             print()
             print(bound_table(rows))
