@@ -141,14 +141,7 @@ def interval_boxes(T, node_box, fr: _Frustum, node, w: int, active) -> tuple[lis
     """The interval test of ``w``-wide ``node``'s child boxes (``wide`` layout, float
     planes): (hit per slot, entry distance per slot), conservative for every ray of the
     group (module docstring)."""
-    planes = []  # planes[p][c]
-    for p in range(6):
-        row = []
-        for jw in range(w // 2):
-            x = dr.gather(T.UInt64, node_box, 3 * w * node + p * (w // 2) + jw, active)
-            row += [dr.reinterpret_array(T.Float, T.UInt32(x & 0xFFFFFFFF)),
-                    dr.reinterpret_array(T.Float, T.UInt32(x >> 32))]  # fmt: skip
-        planes.append(row)
+    planes = tv.all_planes(T, node_box, node, w, active)  # planes[p][c]
     hits, tns = [], []
     for c in range(w):
         tn, tf = fr.tlo, fr.thi
@@ -211,13 +204,7 @@ def _walk(wb, T, fr: _Frustum, par: Params) -> EntryLists:
         hits = [h & (c != EMPTY) for h, c in zip(hits, kids, strict=True)]
         keys = [dr.select(h, dr.maximum(tn, fr.tlo), dr.inf)
                 for h, tn in zip(hits, tns, strict=True)]  # fmt: skip
-        for a, b in tv._NETWORKS[w]:  # nearest first, misses last
-            s = keys[b] < keys[a]
-            keys[a], keys[b] = dr.select(s, keys[b], keys[a]), dr.select(s, keys[a], keys[b])
-            kids[a], kids[b] = dr.select(s, kids[b], kids[a]), dr.select(s, kids[a], kids[b])
-        nhit = zero
-        for h in hits:
-            nhit = dr.select(h, nhit + 1, nhit)
+        nhit = tv.nearest_first(T, hits, keys, kids, w)  # misses last
         expand = cand & (count + sp + nhit <= slots)
         emit = ~expand
         dr.scatter(refs, node, base + count, emit)
@@ -292,6 +279,6 @@ def use_entry(wb, d, any_hit: bool, counters: bool, coherence=None) -> bool:
         return True
     if any_hit or counters or dr.flag(dr.JitFlag.FreezingScope) or dr.width(d[0]) < 4 * tv.PACKET:
         return False
-    if dr.width(wb.node_child) // wb.width < MIN_NODES:
+    if wb.num_nodes < MIN_NODES:
         return False
     return tv.is_coherent(d, coherence)

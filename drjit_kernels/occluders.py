@@ -91,7 +91,7 @@ def use_occluders(wb, d, counters: bool, coherence: Callable[[], float] | None =
     if mode != "auto":
         stride = int(mode)
         return stride if stride > 1 and _has_leaders(dr.width(d[0]), stride) else 0
-    if not _has_leaders(dr.width(d[0]), 0) or dr.width(wb.node_child) // wb.width < MIN_NODES:
+    if not _has_leaders(dr.width(d[0]), 0) or wb.num_nodes < MIN_NODES:
         return 0
     return STRIDE[tv.is_coherent(d, coherence)]
 

@@ -57,7 +57,7 @@ def use_packets(
         return int(mode)
     if any_hit or dr.flag(dr.JitFlag.FreezingScope) or dr.width(d[0]) < 4 * tv.PACKET:
         return 0
-    if dr.width(wb.node_child) // wb.width < MIN_NODES:
+    if wb.num_nodes < MIN_NODES:
         return 0
     return K_DEFAULT if tv.is_coherent(d, coherence) else 0
 

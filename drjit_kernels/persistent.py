@@ -69,7 +69,7 @@ def use_persistent(
         return True
     if dr.width(d[0]) < 4 * tv.PACKET:
         return False
-    big = dr.width(bvh.node_child) // bvh.width >= MIN_NODES
+    big = bvh.num_nodes >= MIN_NODES
     if not big or tv.is_coherent(d, coherence):
         return False
     # A batch of fewer rays than a full sample would have its sample trace all of it

@@ -59,10 +59,11 @@ ray (all loops together).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -149,6 +150,7 @@ OPTS = {
     "entry_depth": "4",
     "entry_slots": "8",
 }
+
 LLVM_BLOCK = 16384  # Dr.Jit's LLVM work-unit size (drjit-core LLVMThreadState::launch)
 MAX_WIDE_STACK = 256  # wide BVHs size their stack from the tree (WideBvh.stack_bound)
 NONE = 0xFFFFFFFF  # "no reference": empty stack / finished ray; also prim on a miss
@@ -844,6 +846,18 @@ def opts_key() -> str:
     return repr(tuple(OPTS.items()))
 
 
+@contextlib.contextmanager
+def opts_restored() -> Iterator[None]:
+    """``OPTS`` as it was on entry, again on exit: for benchmarks that set one variant
+    after another (``bench-levers``, ``bench-render``), whatever they raise."""
+    base = dict(OPTS)
+    try:
+        yield
+    finally:
+        OPTS.clear()
+        OPTS.update(base)
+
+
 def _tree_key(wb) -> tuple:
     """A wide tree's scalars, the part of a recording's key that ``_tree_of`` reads."""
     return (wb.width, wb.stack_bound, wb.num_triangles, tuple(wb.bounds_lo),
@@ -973,14 +987,21 @@ def _wide_boxes(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
 def _wide_boxes_all(T: _Types, box, ray: _Ray, node, tmax, w: int, active):
     """``_wide_boxes`` gathering all six planes of each slot, then picking near and far
     per lane: the form whose addresses do not depend on the ray (see ``_root_visit``)."""
+    planes = all_planes(T, box, node, w, active)
+    return _slab_tests(ray, tmax, w, lambda p, j: planes[p][j])
+
+
+def all_planes(T: _Types, box, node, w: int, active) -> list:
+    """The float planes of wide ``node``'s ``w`` slots, ``planes[p][slot]`` (``p``: lo
+    xyz, hi xyz), from its ``3 * w`` words in ``box`` (``_words``)."""
     word = _words(T, box, 3 * w, node, "box", active)
-    planes = []  # planes[p][slot]
+    planes = []
     for p in range(6):
         vals = []
         for q in range(w // 2):
             vals += _split64(T, word(p * w // 2 + q))
         planes.append(vals)
-    return _slab_tests(ray, tmax, w, lambda p, j: planes[p][j])
+    return planes
 
 
 def _slab_tests(ray: _Ray, tmax, w: int, plane):
@@ -1315,13 +1336,7 @@ def _descend(
         # the likeliest occluders (museum-composite random rays: any hit 4x faster).
         is_leaf = [h & ((c & LEAF_BIT) != 0) for h, c in zip(hits, kids, strict=True)]
         keys = [dr.select(f, -dr.inf, k) for f, k in zip(is_leaf, keys, strict=True)]
-    for a, b in _NETWORKS[w]:
-        swap = keys[b] < keys[a]
-        keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
-        kids[a], kids[b] = dr.select(swap, kids[b], kids[a]), dr.select(swap, kids[a], kids[b])
-    nhit = dr.zeros(T.UInt32, dr.width(cur))
-    for h in hits:
-        nhit = dr.select(h, nhit + 1, nhit)
+    nhit = nearest_first(T, hits, keys, kids, w)
     if wd.cull:
         stack, curd = stack
         stack = _push(wd, stack, [_entry(T, c, k) for c, k in zip(kids, keys, strict=True)],
@@ -1368,6 +1383,19 @@ def _descend(
     if wd.cull:
         stack = (stack, dr.select(leaf, nxtd, curd))
     st[:] = [dr.select(leaf, popped, cur), sp, stack, tc, te, t, nn, nb, *pend]
+
+
+def nearest_first(T: _Types, hits: list, keys: list, kids: list, w: int):
+    """Sort the ``w`` slots' ``keys`` (entry distances, inf for a miss) and ``kids``
+    together, nearest first, in place (``_NETWORKS``); returns the number of ``hits``."""
+    for a, b in _NETWORKS[w]:
+        swap = keys[b] < keys[a]
+        keys[a], keys[b] = dr.select(swap, keys[b], keys[a]), dr.select(swap, keys[a], keys[b])
+        kids[a], kids[b] = dr.select(swap, kids[b], kids[a]), dr.select(swap, kids[a], kids[b])
+    nhit = dr.zeros(T.UInt32, dr.width(hits[0]))
+    for h in hits:
+        nhit = dr.select(h, nhit + 1, nhit)
+    return nhit
 
 
 def _push(wd: _WideData, stack, kids, sp, nhit, inner):

@@ -124,8 +124,7 @@ def run(args: argparse.Namespace) -> int:
     from .cmd_bench_trace import CLOCKS, load_scenes
     from .rays import ray_set_draws
 
-    base = dict(traverse.OPTS)
-    variants = {v: parse_variant(v, base) for v in args.variants or [""]}
+    variants = {v: parse_variant(v, traverse.OPTS) for v in args.variants or [""]}
     ((name, scene),) = load_scenes([args.scene])
     st = scene_triangles(scene)
     # Quantised nodes as well, so the 'quantised' switch has something to read.
@@ -140,18 +139,17 @@ def run(args: argparse.Namespace) -> int:
     print("| scene | rays | variant | closest ratio | ms | any-hit ratio | ms | diff |")
     print("|---|---|---|---:|---:|---:|---:|---:|")
     try:
-        for s in [x.strip() for x in args.sets.split(",") if x.strip()]:
-            b = _bench_set(scene, acc, [d[s] for d in draws], variants, args.repeat, clock)
-            for v in variants:
-                print(
-                    f"| {name} | {s} {len(draws[0][s]):,} | {v or 'defaults'} "
-                    f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.1f} "
-                    f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.1f} "
-                    f"| {b['diff', v]} |"
-                )
+        with traverse.opts_restored():
+            for s in [x.strip() for x in args.sets.split(",") if x.strip()]:
+                b = _bench_set(scene, acc, [d[s] for d in draws], variants, args.repeat, clock)
+                for v in variants:
+                    print(
+                        f"| {name} | {s} {len(draws[0][s]):,} | {v or 'defaults'} "
+                        f"| {b['mi', 'c'] / b[v, 'c']:.2f} | {1e3 * b[v, 'c']:.1f} "
+                        f"| {b['mi', 'a'] / b[v, 'a']:.2f} | {1e3 * b[v, 'a']:.1f} "
+                        f"| {b['diff', v]} |"
+                    )
     finally:
-        traverse.OPTS.clear()
-        traverse.OPTS.update(base)
         dr.set_flag(dr.JitFlag.KernelHistory, history)
     fresh = "; a new draw of rays every run, median run" if args.fresh else ""
     print(f"\nclock: {args.clock}{fresh}; ratio = Mitsuba's time / ours (same run); threads: "

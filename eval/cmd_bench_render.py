@@ -109,16 +109,13 @@ def bench_scene(scene, params: dict, spp: int, repeat: int, variants: dict, cloc
              for k in ("trbvh", "mitsuba")}  # fmt: skip
     theirs = _frames(scene, integ["mitsuba"], spp, repeat, clock)
     path = _frames(scene, mi.load_dict({"type": "path", **params}), spp, repeat, clock)
-    base, rows = dict(traverse.OPTS), []
-    try:
+    rows = []
+    with traverse.opts_restored():
         for name, opts in variants.items():  # each a whole OPTS (``parse_variant``)
             traverse.OPTS.update(opts)
             ours = _frames(scene, integ["trbvh"], spp, repeat, clock)
             rows.append({"variant": name, "ours": ours[:2], "embree": theirs[:2],
                          "path": path[:2], "agree": frac_within(ours[2], theirs[2])})  # fmt: skip
-    finally:
-        traverse.OPTS.clear()
-        traverse.OPTS.update(base)
     return rows
 
 

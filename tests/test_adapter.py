@@ -681,3 +681,16 @@ def test_compressed_loop_tail_lanes(compress):
     outside, *inside = (int(x) for x in out.stdout.split())
     assert outside == 0
     assert inside and all(x == (5 if compress else 0) for x in inside)
+
+
+def test_opts_restored_puts_every_switch_back():
+    """The benchmarks' variants leave ``traverse.OPTS`` as they found it, even when a run
+    raises: changed switches come back and added keys go."""
+    from trbvh.drjit_kernels import traverse
+
+    before = dict(traverse.OPTS)
+    with pytest.raises(RuntimeError, match="mid-run"):
+        with traverse.opts_restored():
+            traverse.OPTS.update(pop="late", extra="1")
+            raise RuntimeError("mid-run")
+    assert traverse.OPTS == before
