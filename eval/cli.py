@@ -25,6 +25,7 @@ COMMANDS = [
     "bench_split",
     "bench_levers",
     "bench_render",
+    "profile_query",
 ]
 
 
