@@ -54,6 +54,40 @@ def parse_variant(variant: str, opts: dict) -> dict:
     return out
 
 
+def lever_accel(scene):
+    """Our accel on ``scene`` as bench-levers times it (and profile-query profiles it):
+    the default builder and width, with the 8-bit nodes too, so the 'quantised' switch
+    has something to read. Returns (the scene's triangles, the accel)."""
+    from trbvh.drjit_kernels.wide import collapse
+    from trbvh.plugin.accel import DEFAULT_WIDTH, TrbvhAccel, default_builder
+    from trbvh.plugin.triangles import scene_triangles
+
+    st = scene_triangles(scene)
+    wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
+    return st, TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
+
+
+def query_fns(scene, acc, ray) -> tuple[dict, dict]:
+    """The queries the lever tools time on ``ray``, each returning what to evaluate: ours
+    {"c": closest hit t, "a": any hit} and Mitsuba's {("c" | "a", coherent flag): ...} at
+    both of its ``coherent`` flags (its time is the faster one's, as in bench-trace's
+    anchor, ``cmd_bench_trace.mitsuba_anchor``)."""
+    import mitsuba as mi
+
+    from .cmd_bench_trace import COHERENT_FLAGS
+
+    on = mi.Bool(True)
+    ours = {
+        "c": lambda: acc.ray_intersect_preliminary(ray, on).t,
+        "a": lambda: acc.ray_test(ray, on),
+    }
+    theirs = {}
+    for f in COHERENT_FLAGS["best"]:
+        theirs["c", f] = lambda f=f: scene.ray_intersect_preliminary(ray, mi.Bool(f), on).t
+        theirs["a", f] = lambda f=f: scene.ray_test(ray, mi.Bool(f), on)
+    return ours, theirs
+
+
 def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> dict:
     """Time of Mitsuba's and of every variant's queries on the rays of ``draws`` (one
     array: the same rays every run, the best run; more: the first for the warm-up, then
@@ -62,45 +96,35 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
     ('diff', v): n}. ``clock``: a timer (seconds), or None to sum
     the query's kernel times."""
     import drjit as dr
-    import mitsuba as mi
     from trbvh.drjit_kernels import traverse
 
-    from .cmd_bench_trace import COHERENT_FLAGS, pick_run, time_query
+    from .cmd_bench_trace import (
+        COHERENT_FLAGS,
+        kernel_seconds,
+        pick_run,
+        time_kernels,
+        time_query,
+    )
     from .rays import _mi_ray
 
-    on = mi.Bool(True)
     rays = [_mi_ray(r) for r in draws]
     dr.eval(rays)
-    ray = rays[0]
-    ours = {
-        "c": lambda: acc.ray_intersect_preliminary(ray, on).t,
-        "a": lambda: acc.ray_test(ray, on),
-    }
-    # Both of Mitsuba's coherent flags; its time is the faster one's (as in bench-trace's
-    # anchor, ``cmd_bench_trace.mitsuba_anchor``).
-    theirs, flags = {}, COHERENT_FLAGS["best"]
-    for f in flags:
-        theirs["c", f] = lambda f=f: scene.ray_intersect_preliminary(ray, mi.Bool(f), on).t
-        theirs["a", f] = lambda f=f: scene.ray_test(ray, mi.Bool(f), on)
+    fns = [query_fns(scene, acc, ray) for ray in rays]
 
     def timed(fn) -> float:
         if clock is not None:  # bench-trace's timer, on the same clock
             return time_query(fn, clock)
-        dr.sync_thread()
-        dr.kernel_history()  # drop what earlier launches left
-        dr.eval(fn())
-        dr.sync_thread()
-        return 1e-3 * sum(k.get("execution_time", 0.0) for k in dr.kernel_history())
+        return kernel_seconds(time_kernels(fn)[1])
 
     out, ref = {}, None
     for v, opts in variants.items():  # warm-up, and the agreement check
         traverse.OPTS.update(opts)
-        got = [np.asarray(q()) for q in ours.values()]
+        got = [np.asarray(q()) for q in fns[0][0].values()]
         ref = ref or got
         out["diff", v] = sum(int(np.sum(a != b)) for a, b in zip(got, ref, strict=True))
     times = {}
     for i in range(max(1, repeat)):
-        ray = rays[(i + 1) % len(rays)]  # the lambdas read it
+        ours, theirs = fns[(i + 1) % len(rays)]
         for k, fn in theirs.items():
             times.setdefault(("mi", *k), []).append(timed(fn))
         for v, opts in variants.items():
@@ -108,17 +132,14 @@ def _bench_set(scene, acc, draws: list, variants: dict, repeat: int, clock) -> d
             for k, fn in ours.items():
                 times.setdefault((v, k), []).append(timed(fn))
     out |= {key: pick_run(t, len(rays) > 1, best=min) for key, t in times.items()}
-    for k in ours:
-        out["mi", k] = min(out.pop(("mi", k, f)) for f in flags)
+    for k in fns[0][0]:
+        out["mi", k] = min(out.pop(("mi", k, f)) for f in COHERENT_FLAGS["best"])
     return out
 
 
 def run(args: argparse.Namespace) -> int:
     import drjit as dr
     from trbvh.drjit_kernels import traverse
-    from trbvh.drjit_kernels.wide import collapse
-    from trbvh.plugin.accel import DEFAULT_WIDTH, TrbvhAccel, default_builder
-    from trbvh.plugin.triangles import scene_triangles
 
     from . import machine
     from .cmd_bench_trace import CLOCKS, load_scenes
@@ -126,10 +147,7 @@ def run(args: argparse.Namespace) -> int:
 
     variants = {v: parse_variant(v, traverse.OPTS) for v in args.variants or [""]}
     ((name, scene),) = load_scenes([args.scene])
-    st = scene_triangles(scene)
-    # Quantised nodes as well, so the 'quantised' switch has something to read.
-    wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
-    acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
+    st, acc = lever_accel(scene)
     draws = ray_set_draws(scene, st.positions, st.indices, args.rays,
                           1 + args.repeat if args.fresh else 1)  # fmt: skip
     clock = CLOCKS.get(args.clock)  # None: the kernels' own times

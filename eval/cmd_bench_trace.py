@@ -201,6 +201,22 @@ def time_query(fn, clock=time.perf_counter) -> float:
     return clock() - t0
 
 
+def time_kernels(fn, clock=time.perf_counter) -> tuple[float, list[dict]]:
+    """``time_query`` of ``fn`` and the kernels it launched (``dr.kernel_history``, which
+    the caller switches on): bench-levers' kernel clock and profile-query's launch list."""
+    import drjit as dr
+
+    _sync()
+    dr.kernel_history()  # drop what earlier launches left
+    seconds = time_query(fn, clock)
+    return seconds, dr.kernel_history()
+
+
+def kernel_seconds(history: list[dict]) -> float:
+    """The summed execution time of ``history``'s launches (kernel history gives ms)."""
+    return 1e-3 * sum(k.get("execution_time", 0.0) for k in history)
+
+
 def simd_efficiency(iters: np.ndarray, packet: int = PACKET) -> float:
     """Mean iterations per ray / mean iterations per ``packet``-lane packet."""
     n = len(iters)

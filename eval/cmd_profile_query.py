@@ -49,22 +49,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _setup(args: argparse.Namespace):
     """(scene name, Mitsuba scene, our accel, the rays as a Mitsuba ray): the scene built
-    as ``bench-levers`` builds it, the ``OPTS`` overrides applied."""
+    as ``bench-levers`` builds it (``lever_accel``), the ``OPTS`` overrides applied."""
     import drjit as dr
     from trbvh.drjit_kernels import traverse
-    from trbvh.drjit_kernels.wide import collapse
-    from trbvh.plugin.accel import DEFAULT_WIDTH, TrbvhAccel, default_builder
-    from trbvh.plugin.triangles import scene_triangles
 
-    from .cmd_bench_levers import parse_variant
+    from .cmd_bench_levers import lever_accel, parse_variant
     from .cmd_bench_trace import load_scenes
     from .rays import _mi_ray, ray_sets
 
     traverse.OPTS.update(parse_variant(args.variant, traverse.OPTS))
     ((name, scene),) = load_scenes([args.scene])
-    st = scene_triangles(scene)
-    wb = collapse(default_builder()(st.positions, st.indices), DEFAULT_WIDTH, quantised=True)
-    acc = TrbvhAccel(scene, bvh=wb, triangles=st, width=DEFAULT_WIDTH)
+    st, acc = lever_accel(scene)
     sets = ray_sets(scene, st.positions, st.indices, args.rays)
     if args.set not in sets:
         raise ValueError(f"unknown ray set {args.set!r}; one of {', '.join(sets)}")
@@ -74,17 +69,13 @@ def _setup(args: argparse.Namespace):
 
 
 def _queries(scene, acc, ray, query: str):
-    """(ours, Mitsuba's at each coherent flag): callables returning what to evaluate."""
-    import mitsuba as mi
+    """(ours, Mitsuba's at each coherent flag) for ``query`` (``QUERIES``): bench-levers'
+    queries (``query_fns``)."""
+    from .cmd_bench_levers import query_fns
 
-    on = mi.Bool(True)
-    if query == "any":
-        return (lambda: acc.ray_test(ray, on)), [
-            lambda f=f: scene.ray_test(ray, mi.Bool(f), on) for f in (False, True)
-        ]
-    return (lambda: acc.ray_intersect_preliminary(ray, on).t), [
-        lambda f=f: scene.ray_intersect_preliminary(ray, mi.Bool(f), on).t for f in (False, True)
-    ]
+    ours, theirs = query_fns(scene, acc, ray)
+    key = query[0]  # "c" | "a"
+    return ours[key], [fn for (k, _), fn in theirs.items() if k == key]
 
 
 def kernel_rows(fn, repeat: int) -> tuple[float, list[dict]]:
@@ -92,29 +83,24 @@ def kernel_rows(fn, repeat: int) -> tuple[float, list[dict]]:
     ``fn`` evaluated, after two warm-up runs."""
     import drjit as dr
 
-    from .cmd_bench_trace import time_query
+    from .cmd_bench_trace import time_kernels
 
     history = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         for _ in range(2):
             dr.eval(fn())
-        dr.sync_thread()
-        best = None
-        for _ in range(max(1, repeat)):
-            dr.kernel_history()  # drop what earlier launches left
-            wall = time_query(fn)
-            got = dr.kernel_history()
-            if best is None or wall < best[0]:
-                best = (wall, got)
+        runs = [time_kernels(fn) for _ in range(max(1, repeat))]
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, history)
-    return best
+    return min(runs, key=lambda r: r[0])
 
 
 def kernel_table(wall: float, kernels: list[dict], theirs: float) -> str:
     """The kernel view as Markdown: one row per launch, then the totals."""
-    busy = sum(k.get("execution_time", 0.0) for k in kernels)
+    from .cmd_bench_trace import kernel_seconds
+
+    busy = 1e3 * kernel_seconds(kernels)  # ms
     lines = ["| # | kernel | lanes | ms | share of kernels |", "|---:|---|---:|---:|---:|"]
     for i, k in enumerate(kernels):
         ms = k.get("execution_time", 0.0)
@@ -201,6 +187,8 @@ def perf_profile(args: argparse.Namespace) -> str:
                                       "-o", str(data), "--", "sleep", str(args.perf)],
                                      capture_output=True, text=True)  # fmt: skip
                 child.wait(timeout=args.perf + 120)
+            except subprocess.TimeoutExpired as e:
+                raise RuntimeError(f"the profiled query did not end: {e}") from e
             finally:
                 if child.poll() is None:
                     child.kill()
